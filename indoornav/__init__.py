@@ -1,0 +1,1 @@
+"""The `indoornav` command line: thin wrappers over `pipeline/` and `services/`."""

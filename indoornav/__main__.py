@@ -1,0 +1,5 @@
+import sys
+
+from indoornav.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""Pure algorithms: importable and testable without any service."""

@@ -1,0 +1,1 @@
+"""Rendered indoor scenes with exact ground truth (see docs/scene.md)."""
