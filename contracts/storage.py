@@ -8,10 +8,15 @@ renames it; publishing a map version writes every object first and the pointer l
 from __future__ import annotations
 
 import abc
+import io
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from contracts.settings import Settings
 
 
 class StorageError(Exception):
@@ -112,8 +117,16 @@ class LocalStore(ObjectStore):
         return self._path(key).is_file()
 
     def list(self, prefix: str = "") -> Iterator[str]:
+        # Walk only below the deepest directory the prefix names: the root may hold far more
+        # than one map (INDOORNAV_HOME also holds rendered scenes).
+        base = self.root
+        head = prefix.rsplit("/", 1)[0] if "/" in prefix else ""
+        if head:
+            base = self.root / _check_key(head)
+            if not base.is_dir():
+                return
         keys = []
-        for p in self.root.rglob("*"):
+        for p in base.rglob("*"):
             if p.is_file() and not p.name.startswith("."):
                 key = p.relative_to(self.root).as_posix()
                 if key.startswith(prefix):
@@ -122,3 +135,112 @@ class LocalStore(ObjectStore):
 
     def delete(self, key: str) -> None:
         self._path(key).unlink(missing_ok=True)
+
+
+class S3Store(ObjectStore):
+    """A bucket on MinIO or any S3 server, through the `minio` client.
+
+    A PUT on S3 makes an object visible whole or not at all, so the same publication rule
+    holds as on disk: objects of a version first, the CURRENT pointer last.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        access_key: str,
+        secret_key: str,
+        bucket: str,
+        *,
+        secure: bool = False,
+        region: str | None = "us-east-1",
+        create_bucket: bool = True,
+    ):
+        from minio import Minio
+        from minio.error import S3Error
+
+        self._S3Error = S3Error
+        self.bucket = bucket
+        self.client = Minio(
+            endpoint, access_key=access_key, secret_key=secret_key, secure=secure, region=region
+        )
+        try:
+            if create_bucket and not self.client.bucket_exists(bucket):
+                self.client.make_bucket(bucket)
+        except S3Error as exc:
+            # Another process may have created it between the check and the call.
+            if exc.code not in ("BucketAlreadyOwnedByYou", "BucketAlreadyExists"):
+                raise StorageError(f"s3 bucket {bucket!r}: {exc}") from exc
+        except Exception as exc:  # urllib3 errors: the server is not there
+            raise StorageError(f"s3 server at {endpoint} unreachable: {exc}") from exc
+
+    def _call(self, what: str, key: str, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except self._S3Error as exc:
+            if exc.code in ("NoSuchKey", "NoSuchObject", "NotFound"):
+                raise NotFound(key) from None
+            raise StorageError(f"s3 {what} {key!r}: {exc}") from exc
+        except NotFound:
+            raise
+        except Exception as exc:
+            raise StorageError(f"s3 {what} {key!r}: {exc}") from exc
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        _check_key(key)
+        self._call(
+            "put", key, self.client.put_object, self.bucket, key, io.BytesIO(data), len(data)
+        )
+
+    def get_bytes(self, key: str) -> bytes:
+        _check_key(key)
+
+        def read() -> bytes:
+            resp = self.client.get_object(self.bucket, key)
+            try:
+                return resp.read()
+            finally:
+                resp.close()
+                resp.release_conn()
+
+        return self._call("get", key, read)
+
+    def exists(self, key: str) -> bool:
+        _check_key(key)
+        try:
+            self._call("stat", key, self.client.stat_object, self.bucket, key)
+            return True
+        except NotFound:
+            return False
+
+    def list(self, prefix: str = "") -> Iterator[str]:
+        objs = self._call(
+            "list",
+            prefix,
+            lambda: [
+                o.object_name
+                for o in self.client.list_objects(self.bucket, prefix=prefix, recursive=True)
+            ],
+        )
+        yield from sorted(k for k in objs if k is not None)
+
+    def delete(self, key: str) -> None:
+        _check_key(key)
+        self._call("delete", key, self.client.remove_object, self.bucket, key)
+
+    def put_file(self, key: str, path: str | os.PathLike) -> None:
+        _check_key(key)
+        self._call("put", key, self.client.fput_object, self.bucket, key, str(path))
+
+
+def open_store(settings: Settings) -> ObjectStore:
+    """The store the settings name: what every service, worker and command should use."""
+    if settings.store == "s3":
+        return S3Store(
+            settings.s3_endpoint,
+            settings.s3_access_key,
+            settings.s3_secret_key,
+            settings.s3_bucket,
+            secure=settings.s3_secure,
+            region=settings.s3_region,
+        )
+    return LocalStore(settings.home)

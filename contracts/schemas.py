@@ -1,0 +1,231 @@
+"""Pydantic schemas of the HTTP API (DESIGN.md) and of the job messages on the queue.
+
+Names follow `XCreate` (what a client sends) / `XPublic` (what the API answers); job
+messages end in `Message` and are what a worker validates before it does anything.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Vec3 = tuple[float, float, float]
+
+# Map ids end up in object keys and URLs: keep them to one safe path segment.
+MAP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+def check_map_id(map_id: str) -> str:
+    if not MAP_ID_RE.match(map_id) or ".." in map_id:
+        raise ValueError(
+            f"invalid map id {map_id!r}: 1-64 characters of letters, digits, '_', '-', '.'"
+        )
+    return map_id
+
+
+# --- jobs ------------------------------------------------------------------------------
+
+JobState = Literal["queued", "running", "succeeded", "failed"]
+JobKind = Literal["build", "grow", "navigation"]
+
+
+class JobPublic(BaseModel):
+    """GET /v1/jobs/{job_id}."""
+
+    job_id: str
+    kind: JobKind
+    map_id: str
+    state: JobState
+    stage: str = "queued"
+    progress: float = Field(0.0, ge=0.0, le=1.0)
+    log: list[str] = []
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    attempts: int = 0
+    created_at: float
+    updated_at: float
+    started_at: float | None = None
+    finished_at: float | None = None
+
+
+class JobList(BaseModel):
+    jobs: list[JobPublic]
+
+
+class PhotosetAccepted(BaseModel):
+    """202 answer of POST /v1/maps/{map}/photosets."""
+
+    job_id: str
+    map_id: str
+    photoset_id: str
+    mode: Literal["build", "grow"]
+    photos: int
+    job_url: str
+
+
+class BuildJobMessage(BaseModel):
+    """A build or grow job: the photos are already in the store under `photo_keys`."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    job_id: str
+    map_id: str
+    mode: Literal["build", "grow"]
+    photoset_id: str
+    photo_keys: list[str] = Field(min_length=1)
+    gcp_key: str | None = None
+    options: dict[str, Any] = {}
+
+    @field_validator("map_id")
+    @classmethod
+    def _map_id(cls, v: str) -> str:
+        return check_map_id(v)
+
+
+class NavigationJobMessage(BaseModel):
+    """Rebuild the navigation artefacts of a published version, publishing a new one."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    job_id: str
+    map_id: str
+    version: str | None = None  # None: the current version
+
+    @field_validator("map_id")
+    @classmethod
+    def _map_id(cls, v: str) -> str:
+        return check_map_id(v)
+
+
+# --- maps ------------------------------------------------------------------------------
+
+
+class MapVersionPublic(BaseModel):
+    version: str
+    current: bool
+    summary: dict[str, Any] = {}
+
+
+class LocalizationStats(BaseModel):
+    """Counters of /localize answers for one map; no photo is kept."""
+
+    queries: int = 0
+    found: int = 0
+    not_found: int = 0
+    rejected: int = 0  # bad input (4xx)
+    success_ratio: float | None = None
+    latency_ms_p50: float | None = None
+    latency_ms_p95: float | None = None
+    recent: list[dict[str, Any]] = []
+
+
+class MapPublic(BaseModel):
+    """GET /v1/maps/{map}: versions and statistics."""
+
+    map_id: str
+    current_version: str | None
+    versions: list[MapVersionPublic]
+    stats: dict[str, Any] = {}
+    photos_uploaded: int = 0
+    photosets: list[str] = []
+    localization: LocalizationStats = LocalizationStats()
+
+
+class MapList(BaseModel):
+    maps: list[str]
+
+
+# --- localisation ----------------------------------------------------------------------
+
+
+class CamFromWorld(BaseModel):
+    rotation: tuple[float, float, float, float]  # [w, x, y, z]
+    translation: Vec3
+
+
+class LocalizePublic(BaseModel):
+    """POST /v1/maps/{map}/localize: found with a pose, or not found with a reason."""
+
+    model_config = ConfigDict(extra="allow")  # the localiser may add a stage breakdown
+
+    found: bool
+    position: Vec3 | None = None
+    cam_from_world: CamFromWorld | None = None
+    heading_deg: float | None = None
+    inliers: int | None = None
+    map_version: str | None = None
+    elapsed_ms: float | None = None
+    reason: str | None = None
+
+
+# --- routes ----------------------------------------------------------------------------
+
+
+class RouteEndpoint(BaseModel):
+    """Where a route starts or ends: a world position or a named POI."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    position: Vec3 | None = None
+    poi: str | None = None
+
+    @model_validator(mode="after")
+    def _one_of(self) -> RouteEndpoint:
+        if (self.position is None) == (self.poi is None):
+            raise ValueError('give exactly one of "position" or "poi"')
+        return self
+
+
+class RouteCreate(BaseModel):
+    model_config = ConfigDict(populate_by_name=True, extra="forbid")
+
+    from_: RouteEndpoint = Field(alias="from")
+    to: RouteEndpoint
+    heading_deg: float | None = None
+
+
+InstructionAction = Literal[
+    "start", "left", "right", "slight_left", "slight_right", "straight", "around", "arrive"
+]
+
+
+class Instruction(BaseModel):
+    action: InstructionAction
+    text: str
+    distance_m: float
+    position: Vec3
+    image_url: str | None = None
+
+
+class RoutePublic(BaseModel):
+    model_config = ConfigDict(extra="allow")  # e.g. "partial", "map_version"
+
+    length_m: float
+    path: list[Vec3]
+    instructions: list[Instruction]
+    minimap_url: str | None = None
+
+
+# --- POIs ------------------------------------------------------------------------------
+
+
+class PoiCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+    name: str = Field(min_length=1, max_length=200)
+    position: Vec3
+
+
+class PoiPublic(PoiCreate):
+    source: Literal["map", "operator"] = "operator"
+
+
+class PoiList(BaseModel):
+    pois: list[PoiPublic]
+
+
+class ErrorPublic(BaseModel):
+    detail: str
