@@ -1,0 +1,347 @@
+"""Floor plan from a metric point cloud (build side).
+
+Steps, each with its parameter in `FloorplanParams`:
+1. Drop outliers (open3d statistical outlier removal).
+2. Drop floor points (below a height threshold, and below and around every camera, since a
+   photographer stood in free space) and ceiling points (a dense layer above the cameras).
+3. Infer the room outline from the wall points and the cameras (concave hull).
+4. Cluster the remaining points in plan with a gap of about 0.5 m (scipy k-d tree on a
+   plan grid, connected components) and keep clusters of at least `min_points` points.
+5. Outline each cluster with shapely's concave hull.
+6. Walkable area = room minus obstacles; the whole thing is written as GeoJSON (plan
+   coordinates `[x, z]`) and extruded into an OBJ mesh.
+
+World frame (DESIGN.md): metres, +Y up, floor at y = 0, plan coordinates (x, z).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import shapely
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+from shapely.geometry import MultiPolygon, Polygon, mapping, shape
+
+GEOJSON_SCHEMA = "indoornav-floorplan/1"
+
+
+class FloorplanError(ValueError):
+    """The cloud cannot give a floor plan (too few points, no cameras, not metric)."""
+
+
+@dataclass(frozen=True)
+class FloorplanParams:
+    # Points lower than this are floor (m). Rendered and reconstructed floors are within a
+    # few centimetres of y = 0 after geo-referencing; furniture legs start at the floor but
+    # have enough points above 8 cm.
+    floor_height_m: float = 0.08
+    # Below and around each camera centre (plan radius, m) everything lower than
+    # `camera_floor_height_m` is floor: the photographer stood there, so it is free space.
+    camera_clear_radius_m: float = 0.45
+    camera_floor_height_m: float = 0.5
+    # A point layer this close below the estimated ceiling is ceiling (m).
+    ceiling_margin_m: float = 0.25
+    # Obstacles higher than this above the floor do not block a walking person (m); points
+    # above it are kept only for the room outline.
+    max_obstacle_height_m: float = 2.4
+    # Statistical outlier removal (open3d): neighbours and standard-deviation ratio.
+    outlier_neighbors: int = 16
+    outlier_std_ratio: float = 2.5
+    # Plan grid for clustering (m): points are binned first so that a dense cloud does not
+    # produce millions of neighbour pairs.
+    grid_m: float = 0.05
+    # Two cells closer than this belong to one obstacle (m); the study used 0.5 m.
+    cluster_gap_m: float = 0.5
+    # Smaller clusters are noise.
+    min_points: int = 10
+    # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull).
+    hull_ratio: float = 0.3
+    # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
+    # samples lies inside the true outline by about the sample spacing.
+    obstacle_margin_m: float = 0.0
+    # Room outline: concave hull ratio of the wall points and camera centres.
+    room_hull_ratio: float = 0.05
+    # Points within this distance of the room outline are wall (m).
+    wall_band_m: float = 0.15
+    # Free-floor slivers narrower than twice this are removed (m): nobody walks there and
+    # they come from gaps between an obstacle and the wall behind it.
+    sliver_m: float = 0.1
+    # Outlines are simplified with this tolerance (m) to keep the mesh small.
+    simplify_m: float = 0.04
+
+
+@dataclass
+class Obstacle:
+    polygon: Polygon
+    height_m: float
+    n_points: int
+
+
+@dataclass
+class Floorplan:
+    boundary: Polygon
+    obstacles: list[Obstacle]
+    walkable: Polygon | MultiPolygon
+    params: FloorplanParams = field(default_factory=FloorplanParams)
+    stats: dict = field(default_factory=dict)
+
+    def to_geojson(self) -> dict:
+        feats = [
+            {
+                "type": "Feature",
+                "properties": {"kind": "boundary"},
+                "geometry": mapping(self.boundary),
+            }
+        ]
+        for i, ob in enumerate(self.obstacles):
+            feats.append(
+                {
+                    "type": "Feature",
+                    "properties": {
+                        "kind": "obstacle",
+                        "id": i,
+                        "height_m": round(ob.height_m, 3),
+                        "n_points": ob.n_points,
+                    },
+                    "geometry": mapping(ob.polygon),
+                }
+            )
+        feats.append(
+            {
+                "type": "Feature",
+                "properties": {"kind": "walkable", "area_m2": round(self.walkable.area, 3)},
+                "geometry": mapping(self.walkable),
+            }
+        )
+        return {
+            "type": "FeatureCollection",
+            "properties": {"schema": GEOJSON_SCHEMA, "params": asdict(self.params), **self.stats},
+            "features": feats,
+        }
+
+
+def load_floorplan_geojson(
+    data: dict | str | Path,
+) -> tuple[Polygon, list[tuple[Polygon, float]], Polygon | MultiPolygon]:
+    """(boundary, [(obstacle, height_m)], walkable) from a floor-plan GeoJSON (ours or the
+    scene generator's ground truth: both use `properties.kind`)."""
+    if not isinstance(data, dict):
+        data = json.loads(Path(data).read_text())
+    boundary, walkable, obstacles = None, None, []
+    for f in data["features"]:
+        kind = f["properties"].get("kind")
+        geom = shape(f["geometry"])
+        if kind == "boundary":
+            boundary = geom
+        elif kind == "walkable":
+            walkable = geom
+        elif kind == "obstacle":
+            obstacles.append((geom, float(f["properties"].get("height_m", 0.0))))
+    if boundary is None or walkable is None:
+        raise FloorplanError("floor plan GeoJSON needs a boundary and a walkable feature")
+    return boundary, obstacles, walkable
+
+
+def _remove_outliers(points: np.ndarray, p: FloorplanParams) -> np.ndarray:
+    """Mask of inliers by open3d's statistical outlier removal."""
+    import open3d as o3d  # heavy import: only the build side needs it
+
+    if len(points) <= p.outlier_neighbors:
+        return np.ones(len(points), bool)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    _, idx = pc.remove_statistical_outlier(p.outlier_neighbors, p.outlier_std_ratio)
+    mask = np.zeros(len(points), bool)
+    mask[np.asarray(idx, dtype=int)] = True
+    return mask
+
+
+def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> float:
+    """Height of the ceiling layer, or +inf when the cloud has none.
+
+    The ceiling is the densest 5 cm height bin above the highest camera (plus 0.3 m) that
+    holds at least 2% of the points; without such a bin the cloud simply has no ceiling."""
+    lo = float(cam_y.max()) + 0.3
+    above = y[y > lo]
+    if len(above) < 0.02 * len(y) or len(above) < 50:
+        return float("inf")
+    bins = np.arange(lo, float(above.max()) + 0.1, 0.05)
+    if len(bins) < 2:
+        return float("inf")
+    hist, edges = np.histogram(above, bins=bins)
+    k = int(np.argmax(hist))
+    if hist[k] < 0.02 * len(y):
+        return float("inf")
+    return float(edges[k])
+
+
+def _as_polygon(geom) -> Polygon | MultiPolygon:
+    """Keep only the areal parts of a shapely result."""
+    geom = shapely.make_valid(geom)
+    if isinstance(geom, Polygon | MultiPolygon):
+        return geom
+    polys = [g for g in getattr(geom, "geoms", []) if isinstance(g, Polygon | MultiPolygon)]
+    return shapely.union_all(polys) if polys else Polygon()
+
+
+def _largest(geom) -> Polygon:
+    if isinstance(geom, MultiPolygon):
+        return max(geom.geoms, key=lambda g: g.area)
+    return geom
+
+
+def _grid_cells(xz: np.ndarray, grid: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unique plan cells: (cell centres, point -> cell index, points per cell)."""
+    keys = np.floor(xz / grid).astype(np.int64)
+    uniq, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return (uniq + 0.5) * grid, inverse.ravel(), counts
+
+
+def build_floorplan(
+    points: np.ndarray,
+    camera_centers: np.ndarray,
+    params: FloorplanParams | None = None,
+) -> Floorplan:
+    """Floor plan from world-frame points (N, 3) and camera centres (M, 3)."""
+    p = params or FloorplanParams()
+    t0 = time.perf_counter()
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    cams = np.asarray(camera_centers, dtype=float).reshape(-1, 3)
+    if len(points) < 100:
+        raise FloorplanError(f"{len(points)} points: too few for a floor plan (need 100)")
+    if len(cams) == 0:
+        raise FloorplanError("no camera positions: the free space cannot be inferred")
+    points = points[np.isfinite(points).all(axis=1)]
+    stats: dict = {"points_in": int(len(points))}
+
+    keep = _remove_outliers(points, p)
+    stats["outliers_removed"] = int((~keep).sum())
+    points = points[keep]
+    y = points[:, 1]
+    xz = points[:, [0, 2]]
+    cam_xz = cams[:, [0, 2]]
+
+    ceiling = _estimate_ceiling(y, cams[:, 1], p)
+    stats["ceiling_m"] = None if not np.isfinite(ceiling) else round(ceiling, 3)
+    not_ceiling = y < ceiling - p.ceiling_margin_m
+    floor = y < p.floor_height_m
+    # Below and around the photographers: floor and whatever noise lies on it.
+    near_cam = np.zeros(len(points), bool)
+    for idx in cKDTree(xz).query_ball_point(cam_xz, p.camera_clear_radius_m):
+        near_cam[idx] = True
+    near_cam &= y < p.camera_floor_height_m
+    stats["floor_removed"] = int((floor | near_cam).sum())
+    stats["ceiling_removed"] = int((~not_ceiling).sum())
+
+    # Room outline: every non-floor, non-ceiling point and the cameras. Walls are dense at
+    # the outside of that set, so a tight concave hull follows them.
+    structure = xz[not_ceiling & ~floor]
+    if len(structure) < 100:
+        raise FloorplanError("almost every point is floor or ceiling: no walls or furniture")
+    room_cells, _, _ = _grid_cells(np.vstack([structure, cam_xz]), p.grid_m)
+    room = shapely.concave_hull(shapely.multipoints(room_cells), ratio=p.room_hull_ratio)
+    room = _largest(_as_polygon(room)).simplify(p.simplify_m)
+    if room.is_empty or room.area < 1.0:
+        raise FloorplanError("room outline is empty or smaller than 1 m^2: is the map metric?")
+    ring = room.exterior
+
+    cand = not_ceiling & ~floor & ~near_cam & (y < p.max_obstacle_height_m)
+    cxz, cy = xz[cand], y[cand]
+    # Wall points: those in a band along the outline. They define the room, not obstacles.
+    dist_to_ring = shapely.distance(ring, shapely.points(cxz))
+    interior = dist_to_ring > p.wall_band_m
+    cxz, cy = cxz[interior], cy[interior]
+    stats["wall_points"] = int((~interior).sum())
+    # The hull runs along the outermost wall samples; the wall surface is where they are
+    # dense, so move the outline in by the median depth of the wall band.
+    wall_depth = float(np.median(dist_to_ring[~interior])) if (~interior).any() else 0.0
+    room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
+    stats["wall_inset_m"] = round(wall_depth, 3)
+
+    obstacles: list[Obstacle] = []
+    if len(cxz) >= p.min_points:
+        centres, inverse, counts = _grid_cells(cxz, p.grid_m)
+        # Cells, not points, are linked: a gap of `cluster_gap_m` between cell centres.
+        pairs = cKDTree(centres).query_pairs(p.cluster_gap_m, output_type="ndarray")
+        n = len(centres)
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+        n_comp, label = connected_components(graph, directed=False)
+        point_label = label[inverse]
+        pts_per = np.bincount(point_label, minlength=n_comp)
+        for c in range(n_comp):
+            if pts_per[c] < p.min_points:
+                continue
+            cell_pts = centres[label == c]
+            hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
+            # Half a cell plus the margin: cells are centres of p.grid_m squares.
+            poly = _as_polygon(hull.buffer(p.grid_m / 2 + p.obstacle_margin_m, quad_segs=2))
+            poly = _as_polygon(poly.intersection(room)).simplify(p.simplify_m)
+            if poly.is_empty or poly.area < 1e-3:
+                continue
+            h = float(np.percentile(cy[point_label == c], 95))
+            for part in getattr(poly, "geoms", [poly]):
+                obstacles.append(Obstacle(part, h, int(pts_per[c])))
+    stats["clusters"] = len(obstacles)
+
+    blocked = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
+    walkable = _as_polygon(room.difference(blocked))
+    # Opening: removes slivers between obstacles and walls that nobody can walk through.
+    walkable = _as_polygon(
+        walkable.buffer(-p.sliver_m, join_style="mitre").buffer(p.sliver_m, join_style="mitre")
+    )
+    walkable = _as_polygon(walkable.intersection(room).difference(blocked))
+    # Keep free floor that a photographer can reach; pieces without cameras are tiny
+    # enclosed gaps (behind furniture) that the route could never use.
+    parts = list(getattr(walkable, "geoms", [walkable]))
+    cam_pts = shapely.points(cam_xz)
+    reach = [g for g in parts if shapely.intersects(g, cam_pts).any() or g.area > 2.0]
+    walkable = shapely.union_all(reach) if reach else walkable
+    stats["walkable_area_m2"] = round(float(walkable.area), 3)
+    stats["build_s"] = round(time.perf_counter() - t0, 3)
+    return Floorplan(room, obstacles, walkable, p, stats)
+
+
+def write_geojson(fp: Floorplan, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(fp.to_geojson()))
+    return path
+
+
+def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
+    """Obstacle outlines extruded from y = 0 to their height, as Wavefront OBJ text.
+
+    Side walls are quads; caps are triangulated with `triangle` so concave outlines close."""
+    import triangle as tr
+
+    lines = ["# indoornav obstacles: world frame, metres, +Y up"]
+    base = 1
+    for k, (poly, h) in enumerate(obstacles):
+        poly = shapely.orient_polygons(poly)
+        ring = np.asarray(poly.exterior.coords)[:-1]
+        n = len(ring)
+        if n < 3:
+            continue
+        lines.append(f"o obstacle_{k}")
+        for x, z in ring:
+            lines.append(f"v {x:.4f} 0 {z:.4f}")
+        for x, z in ring:
+            lines.append(f"v {x:.4f} {h:.4f} {z:.4f}")
+        for i in range(n):
+            j = (i + 1) % n
+            a, b, c, d = base + i, base + j, base + n + j, base + n + i
+            lines.append(f"f {a} {d} {c} {b}")
+        seg = np.stack([np.arange(n), (np.arange(n) + 1) % n], axis=1)
+        t = tr.triangulate({"vertices": ring, "segments": seg}, "p")
+        # Caps reuse the ring vertices; Triangle adds none with plain "p" on a simple ring.
+        if len(t["vertices"]) == n:
+            for a, b, c in t["triangles"]:
+                lines.append(f"f {base + n + a} {base + n + c} {base + n + b}")
+                lines.append(f"f {base + a} {base + b} {base + c}")
+        base += 2 * n
+    return "\n".join(lines) + "\n"
