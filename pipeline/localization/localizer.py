@@ -1,0 +1,225 @@
+"""The Localizer: one loaded map version, many concurrent queries, hot swap.
+
+    loc = Localizer("data/.../versions/0003", map_version="0003")
+    answer = loc.localize(jpeg_bytes, name="me.jpg")
+    loc.swap("data/.../versions/0004", map_version="0004")  # in-flight queries finish on 0003
+    loc.close()
+
+A query: the photo's bytes go to a pool worker (decode, EXIF focal prior, resize, SIFT,
+retrieval of the top-k map photos); the candidates are split over the workers for matching;
+the merged 2D-3D correspondences go to pycolmap's absolute pose (LO-RANSAC + refinement) in
+the calling thread; the pose is accepted by inlier count and ratio and by sanity (inside the
+map's bounds, at a plausible height). Nothing is written to disk.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.localization.index import INDEX_DIR, build_index
+from pipeline.localization.matching import Matches, MatchOptions, merge
+from pipeline.localization.pool import (
+    Extracted,
+    MatcherPool,
+    w_extract_safe,
+    w_match,
+    w_match_direct,
+)
+from pipeline.localization.pose import PoseOptions, best_pose, camera_hypotheses, sanity_reason
+from pipeline.localization.query import DEFAULT_MAX_FEATURES, DEFAULT_MAX_SIDE, BadImage
+
+MIN_QUERY_FEATURES = 50
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    top_k: int = 8
+    retrieval: str = "vocab"  # "vocab" (top-k photos) or "direct" (every 3D point)
+    max_side: int = DEFAULT_MAX_SIDE
+    max_features: int = DEFAULT_MAX_FEATURES
+    workers: int = 0  # 0: one per core
+    match: MatchOptions = field(default_factory=MatchOptions)
+    pose: PoseOptions = field(default_factory=PoseOptions)
+
+
+class _MapState:
+    """One map version: its pool and what the calling side needs (points, bounds)."""
+
+    def __init__(self, bundle_dir: Path, map_version: str, config: LocalizerConfig):
+        self.bundle_dir = bundle_dir
+        self.map_version = map_version
+        build_index(bundle_dir)  # no-op when the bundle already has it
+        folder = bundle_dir / INDEX_DIR
+        meta = json.loads((folder / "index.json").read_text())
+        with np.load(folder / "index.npz") as z:
+            self.points = np.array(z["points"])
+        self.cameras: list[dict] = meta["cameras"]
+        self.bounds: dict = meta["bounds"]
+        self.names: list[str] = meta["names"]
+        self.meta = meta
+        workers = config.workers or os.cpu_count() or 1
+        self.pool = MatcherPool(str(bundle_dir), workers, config.max_side, config.max_features)
+        self._active = 0
+        self._cv = threading.Condition()
+
+    def acquire(self) -> None:
+        with self._cv:
+            self._active += 1
+
+    def release(self) -> None:
+        with self._cv:
+            self._active -= 1
+            self._cv.notify_all()
+
+    def retire(self) -> None:
+        """Shut the pool down once the queries still running on it are done."""
+
+        def wait_and_close():
+            with self._cv:
+                self._cv.wait_for(lambda: self._active == 0)
+            self.pool.shutdown()
+
+        threading.Thread(target=wait_and_close, name="retire-map", daemon=True).start()
+
+
+class Localizer:
+    """Localises photos against one map version; thread-safe."""
+
+    def __init__(
+        self,
+        bundle_dir: str | os.PathLike,
+        map_version: str | None = None,
+        config: LocalizerConfig | None = None,
+    ):
+        self.config = config or LocalizerConfig()
+        bundle = Path(bundle_dir)
+        self._lock = threading.Lock()
+        self._state = _MapState(bundle, map_version or bundle.name, self.config)
+
+    @property
+    def map_version(self) -> str:
+        return self._state.map_version
+
+    def swap(self, bundle_dir: str | os.PathLike, map_version: str | None = None) -> None:
+        """Load another map version and route new queries to it; queries already running
+        finish on the old one, whose workers are then stopped. Loading happens before the
+        switch, so no query waits for it."""
+        bundle = Path(bundle_dir)
+        new = _MapState(bundle, map_version or bundle.name, self.config)
+        with self._lock:
+            old, self._state = self._state, new
+        old.retire()
+
+    def close(self) -> None:
+        with self._lock:
+            st = self._state
+        st.retire()
+
+    def __enter__(self) -> Localizer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def worker_memory(self) -> list[tuple[int, int]]:
+        """[(pid, resident bytes)] of the current map version's workers."""
+        return self._state.pool.memory()
+
+    def localize(self, image_bytes: bytes, name: str | None = None) -> dict:
+        """DESIGN.md's /localize answer plus `stages_ms` and `diagnostics`.
+
+        Raises BadImage (a ValueError) when the bytes are not a readable photo."""
+        with self._lock:
+            st = self._state
+            st.acquire()
+        try:
+            return self._localize(st, image_bytes, name)
+        finally:
+            st.release()
+
+    def _localize(self, st: _MapState, image_bytes: bytes, name: str | None) -> dict:
+        t0 = time.perf_counter()
+        cfg = self.config
+        stages: dict[str, float] = {}
+        diag: dict = {"image": name} if name else {}
+
+        def answer(found: bool, **kw) -> dict:
+            stages["total"] = (time.perf_counter() - t0) * 1e3
+            out = {"found": found, **kw, "map_version": st.map_version}
+            out["elapsed_ms"] = round(stages["total"], 1)
+            out["stages_ms"] = {k: round(v, 1) for k, v in stages.items()}
+            out["diagnostics"] = diag
+            return out
+
+        ex = st.pool.submit(w_extract_safe, image_bytes, cfg.top_k).result()
+        if isinstance(ex, BadImage):
+            raise ex
+        assert isinstance(ex, Extracted)
+        t_ex = time.perf_counter()
+        stages.update(ex.timings_ms)
+        inner = sum(ex.timings_ms.values())
+        feats = ex.features
+        diag["features"] = len(feats.descriptors)
+        diag["focal_prior"] = feats.prior.source
+        if len(feats.descriptors) < MIN_QUERY_FEATURES:
+            stages["queue_ipc"] = (t_ex - t0) * 1e3 - inner
+            return answer(False, reason=f"too little texture ({len(feats.descriptors)} features)")
+
+        # Matching, fanned out over the workers.
+        t_m0 = time.perf_counter()
+        if cfg.retrieval == "direct":
+            parts = [st.pool.submit(w_match_direct, feats.descriptors, cfg.match).result()]
+        else:
+            cands = [i for i, _ in ex.candidates]
+            diag["candidates"] = [st.names[i] for i in cands]
+            n = max(1, min(st.pool.workers, len(cands)))
+            chunks = [cands[j::n] for j in range(n)]
+            futs = [st.pool.submit(w_match, feats.descriptors, c, cfg.match) for c in chunks if c]
+            parts = [f.result() for f in futs]
+        t_m1 = time.perf_counter()
+        matches: Matches = merge([p for p, _ in parts])
+        stages["match"] = max((ms for _, ms in parts), default=0.0)
+        stages["queue_ipc"] = (t_ex - t0) * 1e3 - inner + (t_m1 - t_m0) * 1e3 - stages["match"]
+        diag["correspondences"] = len(matches.query_idx)
+        if len(matches.query_idx) < cfg.pose.min_inliers:
+            stages["merge"] = (time.perf_counter() - t_m1) * 1e3
+            return answer(False, reason=f"no matching map photo ({len(matches.query_idx)} matches)")
+        t_p0 = time.perf_counter()
+        stages["merge"] = (t_p0 - t_m1) * 1e3
+        p2d = feats.keypoints[matches.query_idx]
+        p3d = st.points[matches.point_idx]
+        hyps = camera_hypotheses(feats.prior, feats.width, feats.height, st.cameras)
+        res, why = best_pose(p2d, p3d, hyps, cfg.pose, feats.scale, feats.width, feats.height)
+        stages["pose"] = (time.perf_counter() - t_p0) * 1e3
+        if res is None:
+            return answer(False, reason=why)
+        diag.update(
+            inlier_ratio=round(res.inlier_ratio, 3),
+            focal_px=round(res.focal_px, 1),
+            focal_source=res.focal_source,
+        )
+        if res.inliers < cfg.pose.min_inliers:
+            return answer(False, reason=f"too few inliers ({res.inliers})", inliers=res.inliers)
+        if res.inlier_ratio < cfg.pose.min_inlier_ratio:
+            return answer(
+                False,
+                reason=f"inlier ratio too low ({res.inlier_ratio:.2f})",
+                inliers=res.inliers,
+            )
+        bad = sanity_reason(res.pose, st.bounds, cfg.pose)
+        if bad:
+            return answer(False, reason=bad, inliers=res.inliers)
+        return answer(
+            True,
+            position=[round(float(v), 4) for v in res.pose.center],
+            cam_from_world=res.pose.to_json(),
+            heading_deg=round(res.pose.heading_deg, 2),
+            inliers=res.inliers,
+        )

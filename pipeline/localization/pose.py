@@ -1,0 +1,183 @@
+"""Absolute pose from 2D-3D correspondences (pycolmap: LO-RANSAC, then refinement), the
+choice of the query camera, and the acceptance test."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pycolmap
+
+from pipeline.geometry import Pose
+from pipeline.localization.query import FocalPrior, focal_plausible
+
+# A map camera is taken as the query's camera when its focal length, scaled to the query's
+# size, is within this of the EXIF prior: same phone, and the map's calibration (refined by
+# bundle adjustment, with distortion) is better than EXIF's rounded millimetres.
+SAME_CAMERA_TOLERANCE = 0.05
+# Inliers a focal-length estimate must rest on before it is trusted over the map's camera.
+MIN_INLIERS_FOCAL = 100
+
+
+@dataclass(frozen=True)
+class PoseOptions:
+    ransac_max_error_px: float = 6.0  # at the resized query's scale; scaled to the original
+    min_inliers: int = 40
+    min_inlier_ratio: float = 0.2
+    # Pose sanity: the camera must stand inside the map's points' box grown by this (plan)
+    # and within this of the height band of the map's own photos.
+    bounds_margin_m: float = 1.0
+    height_margin_m: float = 1.0
+
+
+@dataclass
+class CameraHypothesis:
+    camera: pycolmap.Camera
+    estimate_focal: bool
+    source: str  # "map", "exif", "estimated"
+
+
+@dataclass
+class PoseResult:
+    pose: Pose
+    inliers: int
+    correspondences: int
+    focal_px: float
+    focal_source: str
+    inlier_mask: np.ndarray = field(repr=False)
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.inliers / max(self.correspondences, 1)
+
+
+def _scaled_map_camera(cam: dict, width: int, height: int) -> pycolmap.Camera | None:
+    """The map camera rescaled to the query's size, if the aspect ratio agrees."""
+    if abs(cam["width"] / cam["height"] - width / height) > 0.01:
+        return None
+    c = pycolmap.Camera.create_from_model_name(1, cam["model"], 1.0, cam["width"], cam["height"])
+    c.params = cam["params"]
+    if (cam["width"], cam["height"]) != (width, height):
+        c.rescale(width, height)
+    return c
+
+
+def camera_hypotheses(
+    prior: FocalPrior, width: int, height: int, map_cameras: list[dict]
+) -> list[CameraHypothesis]:
+    """Which cameras to try for a query, best first."""
+    scaled = [c for c in (_scaled_map_camera(m, width, height) for m in map_cameras) if c]
+    if prior.focal_px is not None:
+        for c in scaled:
+            if abs(c.mean_focal_length() / prior.focal_px - 1.0) <= SAME_CAMERA_TOLERANCE:
+                return [CameraHypothesis(c, False, "map")]
+        cam = pycolmap.Camera.create_from_model_name(
+            1, "SIMPLE_RADIAL", prior.focal_px, width, height
+        )
+        return [CameraHypothesis(cam, False, "exif")]
+    # No EXIF: the map's own camera (same phone is the common case) and an estimate.
+    hyps = [CameraHypothesis(c, False, "map") for c in scaled]
+    guess = pycolmap.Camera.create_from_model_name(
+        1, "SIMPLE_PINHOLE", 1.2 * max(width, height), width, height
+    )
+    hyps.append(CameraHypothesis(guess, True, "estimated"))
+    return hyps
+
+
+def estimate_pose(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    hyp: CameraHypothesis,
+    opts: PoseOptions,
+    scale: float,
+) -> PoseResult | None:
+    if len(points2D) < 6:
+        return None
+    # A copy: the estimator writes the refined focal length into the camera it is given.
+    src = hyp.camera
+    camera = pycolmap.Camera.create_from_model_name(1, src.model.name, 1.0, src.width, src.height)
+    camera.params = src.params
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.estimate_focal_length = hyp.estimate_focal
+    est.ransac.max_error = opts.ransac_max_error_px * max(scale, 1.0)
+    est.ransac.min_inlier_ratio = 0.05
+    est.ransac.max_num_trials = 2000
+    est.ransac.random_seed = 0  # the same photo gives the same answer
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = hyp.estimate_focal
+    ref.refine_extra_params = False
+    ret = pycolmap.estimate_and_refine_absolute_pose(
+        np.ascontiguousarray(points2D, dtype=np.float64),
+        np.ascontiguousarray(points3D, dtype=np.float64),
+        camera,
+        est,
+        ref,
+    )
+    if ret is None:
+        return None
+    m = ret["cam_from_world"].matrix()
+    return PoseResult(
+        pose=Pose(np.array(m[:, :3]), np.array(m[:, 3])),
+        inliers=int(ret["num_inliers"]),
+        correspondences=len(points2D),
+        focal_px=float(camera.mean_focal_length()),
+        focal_source=hyp.source,
+        inlier_mask=np.asarray(ret["inlier_mask"], dtype=bool),
+    )
+
+
+def best_pose(
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    hyps: list[CameraHypothesis],
+    opts: PoseOptions,
+    scale: float,
+    width: int,
+    height: int,
+) -> tuple[PoseResult | None, str | None]:
+    """The best hypothesis' pose, or None with the reason none was plausible.
+
+    Without EXIF the estimated focal length is preferred once it rests on enough inliers
+    (`MIN_INLIERS_FOCAL`): a free focal length always fits at least as many points, so
+    only a count comparison would always pick it, while a phone other than the mapping
+    one is exactly the case where the map's focal length is wrong."""
+    fixed: PoseResult | None = None
+    estimated: PoseResult | None = None
+    implausible = False
+    for h in hyps:
+        r = estimate_pose(points2D, points3D, h, opts, scale)
+        if r is None:
+            continue
+        if h.estimate_focal:
+            if focal_plausible(r.focal_px, width, height):
+                estimated = r
+            else:
+                implausible = True
+        elif fixed is None or r.inliers > fixed.inliers:
+            fixed = r
+    # 5% slack: LO-RANSAC's count varies by a few percent between runs.
+    if (
+        estimated is not None
+        and estimated.inliers >= MIN_INLIERS_FOCAL
+        and (fixed is None or estimated.inliers >= 0.95 * fixed.inliers)
+    ):
+        return estimated, None
+    if fixed is not None:
+        return fixed, None
+    if estimated is not None:
+        return estimated, None
+    return None, "implausible focal length" if implausible else "no pose found"
+
+
+def sanity_reason(pose: Pose, bounds: dict, opts: PoseOptions) -> str | None:
+    """Why a pose cannot be right for this map, or None."""
+    c = pose.center
+    lo = np.minimum(bounds["points_lo"], bounds["centers_lo"]) - opts.bounds_margin_m
+    hi = np.maximum(bounds["points_hi"], bounds["centers_hi"]) + opts.bounds_margin_m
+    if not (lo[0] <= c[0] <= hi[0] and lo[2] <= c[2] <= hi[2]):
+        return "pose outside the map bounds"
+    y_lo = bounds["centers_lo"][1] - opts.height_margin_m
+    y_hi = bounds["centers_hi"][1] + opts.height_margin_m
+    if not (y_lo <= c[1] <= y_hi):
+        return f"implausible camera height ({c[1]:.2f} m)"
+    return None

@@ -1,0 +1,179 @@
+"""The query photo: decode, focal-length prior from EXIF, resize, SIFT.
+
+Keypoints are returned in the original photo's pixel frame (COLMAP convention: the centre
+of the top-left pixel is (0.5, 0.5), so scaling by the resize factor is exact), and the
+descriptors in COLMAP's uint8 quantisation, so they compare directly with the map's.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+# Long side the query is resized to before SIFT. 1280 px keeps enough fine texture for
+# centimetre poses and runs SIFT (first octave 0) in ~0.15 s on one core.
+DEFAULT_MAX_SIDE = 1280
+DEFAULT_MAX_FEATURES = 4096
+# A plausible phone camera: horizontal field of view of 25..110 degrees, i.e. a focal
+# length of 0.35..2.25 times the long side. Outside that, a focal estimate is a failure
+# of the estimator (the study's "wrong focal length" photos), not a real lens.
+MIN_FOCAL_RATIO = 0.35
+MAX_FOCAL_RATIO = 2.25
+MAX_PIXELS = 60_000_000
+
+_EXIF_IFD = 0x8769
+_FOCAL_LENGTH = 0x920A
+_FOCAL_35MM = 0xA405
+_MAKE = 0x010F
+_MODEL = 0x0110
+
+
+class BadImage(ValueError):
+    """The bytes are not a photo we can read."""
+
+
+@dataclass(frozen=True)
+class FocalPrior:
+    focal_px: float | None  # in pixels of the original photo; None when EXIF has none
+    source: str  # "exif_35mm" | "none"
+    make: str | None = None
+    model: str | None = None
+    focal_mm: float | None = None
+
+
+@dataclass
+class QueryFeatures:
+    width: int  # original photo size
+    height: int
+    keypoints: np.ndarray  # (n, 2) float64, original pixel frame
+    descriptors: np.ndarray  # (n, 128) uint8
+    prior: FocalPrior
+    scale: float  # original / resized
+    timings_ms: dict
+
+
+def focal_plausible(focal_px: float, width: int, height: int) -> bool:
+    r = focal_px / max(width, height)
+    return MIN_FOCAL_RATIO <= r <= MAX_FOCAL_RATIO
+
+
+def _ratio(v) -> float | None:
+    try:
+        f = float(v)
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return f if math.isfinite(f) and f > 0 else None
+
+
+def focal_prior_from_exif(img: Image.Image, width: int, height: int) -> FocalPrior:
+    """Focal length in pixels from EXIF FocalLengthIn35mmFilm (36 mm film width across the
+    long side, as COLMAP and phone makers use it)."""
+    try:
+        exif = img.getexif()
+    except Exception:  # a corrupt EXIF block is no reason to reject the photo
+        return FocalPrior(None, "none")
+    sub = exif.get_ifd(_EXIF_IFD) if exif else {}
+    make = exif.get(_MAKE) if exif else None
+    model = exif.get(_MODEL) if exif else None
+    f35 = _ratio(sub.get(_FOCAL_35MM)) if sub else None
+    fmm = _ratio(sub.get(_FOCAL_LENGTH)) if sub else None
+    make = str(make).strip("\x00 ") if make else None
+    model = str(model).strip("\x00 ") if model else None
+    if f35:
+        fpx = f35 / 36.0 * max(width, height)
+        if focal_plausible(fpx, width, height):
+            return FocalPrior(fpx, "exif_35mm", make, model, fmm)
+    return FocalPrior(None, "none", make, model, fmm)
+
+
+def decode(image_bytes: bytes) -> tuple[np.ndarray, FocalPrior]:
+    """Bytes -> (grey uint8 image as taken, EXIF focal prior). Raises BadImage."""
+    if not image_bytes:
+        raise BadImage("empty image")
+    try:
+        img = Image.open(io.BytesIO(image_bytes))
+        if img.width * img.height > MAX_PIXELS:
+            raise BadImage(f"image too large: {img.width}x{img.height}")
+        prior_src = img
+        # Phones store portrait shots as landscape pixels plus an orientation tag.
+        img = ImageOps.exif_transpose(img)
+        grey = np.asarray(img.convert("L"))
+    except BadImage:
+        raise
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
+        raise BadImage(f"not a readable JPEG or PNG: {exc}") from exc
+    h, w = grey.shape
+    if min(w, h) < 64:
+        raise BadImage(f"image too small: {w}x{h}")
+    return grey, focal_prior_from_exif(prior_src, w, h)
+
+
+class FeatureExtractor:
+    """SIFT with COLMAP's extractor (the map's descriptors come from the same code).
+
+    pycolmap's extractor is not documented as thread-safe: one per thread."""
+
+    def __init__(self, max_side: int = DEFAULT_MAX_SIDE, max_features: int = DEFAULT_MAX_FEATURES):
+        self.max_side = max_side
+        self.max_features = max_features
+        self._local = threading.local()
+
+    def _extractor(self):
+        ext = getattr(self._local, "ext", None)
+        if ext is None:
+            opts = pycolmap.FeatureExtractionOptions()
+            opts.num_threads = 1
+            opts.max_image_size = self.max_side
+            opts.sift.max_num_features = self.max_features
+            # No upsampled first octave: it quadruples the cost for features finer than
+            # the map's own, which were extracted from photos at least as large.
+            opts.sift.first_octave = 0
+            ext = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
+            self._local.ext = ext
+        return ext
+
+    def __call__(self, image_bytes: bytes) -> QueryFeatures:
+        import time
+
+        import cv2
+
+        t0 = time.perf_counter()
+        grey, prior = decode(image_bytes)
+        h, w = grey.shape
+        t1 = time.perf_counter()
+        scale = max(w, h) / self.max_side
+        if scale > 1.0:
+            small = cv2.resize(
+                grey,
+                (round(w / scale), round(h / scale)),
+                interpolation=cv2.INTER_AREA,
+            )
+            scale_x, scale_y = w / small.shape[1], h / small.shape[0]
+        else:
+            small, scale_x, scale_y = grey, 1.0, 1.0
+        t2 = time.perf_counter()
+        kps, descs = self._extractor().extract_from_uint8_array(np.ascontiguousarray(small))
+        kp = pycolmap.keypoints_to_matrix(kps)[:, :2].astype(np.float64)
+        desc = np.asarray(descs.data, dtype=np.uint8)
+        kp[:, 0] *= scale_x
+        kp[:, 1] *= scale_y
+        t3 = time.perf_counter()
+        return QueryFeatures(
+            width=w,
+            height=h,
+            keypoints=kp,
+            descriptors=desc,
+            prior=prior,
+            scale=max(scale_x, scale_y),
+            timings_ms={
+                "decode": (t1 - t0) * 1e3,
+                "resize": (t2 - t1) * 1e3,
+                "sift": (t3 - t2) * 1e3,
+            },
+        )
