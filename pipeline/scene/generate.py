@@ -1,0 +1,331 @@
+"""`indoornav scene generate`: render a scene and write its ground truth (docs/scene.md)."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import multiprocessing as mp
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from PIL import Image, TiffImagePlugin
+
+from pipeline.geometry import Pose, look_pose
+from pipeline.scene import layout as lay
+from pipeline.scene.render import Camera, Lighting, Renderer
+from pipeline.scene.trajectory import CLEARANCE, mapping_walk, perturbed
+from pipeline.shortest_path import VisibilityGraph, free_space
+
+SCHEMA = "indoornav-scene/1"
+AGENT_RADIUS = 0.25
+MAKE, MODEL = "IndoorNav", "RenderCam 4:3"
+SENSOR_WIDTH_MM = 6.4  # a typical phone main sensor
+# 800x600, about 65 degrees across: a phone's main camera at a modest resolution.
+CAMERA = Camera(width=800, height=600, f=628.0, k=-0.03)
+
+QUERY_COUNTS = {
+    "small": {"mapping": 3, "novel": 3, "lighting": 3, "blur": 3, "moved": 3, "outside": 2, "blank": 2},
+    "full": {"mapping": 10, "novel": 10, "lighting": 10, "blur": 10, "moved": 6, "outside": 6, "blank": 4},
+}
+ROUTE_COUNTS = {"small": 6, "full": 24}
+GCP_COUNT = 6
+
+
+@dataclass
+class Query:
+    name: str
+    variant: str
+    positive: bool
+    pose: Pose
+    room: str
+
+
+def exif_bytes(cam: Camera) -> bytes:
+    exif = Image.Exif()
+    exif[0x010F] = MAKE
+    exif[0x0110] = MODEL
+    sub = exif.get_ifd(0x8769)
+    f_mm = cam.f * SENSOR_WIDTH_MM / cam.width
+    sub[0x920A] = TiffImagePlugin.IFDRational(round(f_mm * 1000), 1000)  # FocalLength
+    # 35 mm equivalent: f_px / long side x 36 mm (how COLMAP reads it back).
+    sub[0xA405] = round(cam.f / max(cam.width, cam.height) * 36.0)
+    return exif.tobytes()
+
+
+def save_jpeg(path: Path, rgb: np.ndarray, cam: Camera, quality: int = 92) -> None:
+    buf = io.BytesIO()
+    Image.fromarray(rgb).save(buf, "JPEG", quality=quality, exif=exif_bytes(cam))
+    tmp = path.with_suffix(".part")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, path)
+
+
+def _sensor_noise(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    noisy = rgb.astype(np.float32) + rng.normal(0, 1.5, rgb.shape)
+    return np.clip(noisy, 0, 255).astype(np.uint8)
+
+
+def motion_blur(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    n = int(rng.integers(9, 16))
+    k = np.zeros((n, n), np.float32)
+    k[n // 2] = 1.0
+    rot = cv2.getRotationMatrix2D((n / 2 - 0.5, n / 2 - 0.5), float(rng.uniform(0, 180)), 1.0)
+    k = cv2.warpAffine(k, rot, (n, n))
+    return cv2.filter2D(rgb, -1, k / k.sum())
+
+
+# Rendering runs in worker processes that inherit the renderers (fork), so each texture set
+# is built once per scene variant, not per photo.
+_RENDERERS: dict[str, Renderer] = {}
+
+
+def _render_job(job: tuple) -> np.ndarray:
+    key, pose_R, pose_t, light, seed, post = job
+    rgb = _RENDERERS[key].render(CAMERA, Pose(pose_R, pose_t), light)
+    rng = np.random.default_rng(seed)
+    if post == "blur":
+        rgb = motion_blur(rgb, rng)
+    return _sensor_noise(rgb, rng)
+
+
+def _render_all(jobs: list[tuple], paths: list[Path], workers: int, progress: Callable[[int, int], None]) -> None:
+    ctx = mp.get_context("fork")
+    done = 0
+    if workers <= 1:
+        it = map(_render_job, jobs)
+        pool = None
+    else:
+        pool = ctx.Pool(workers)
+        it = pool.imap(_render_job, jobs, chunksize=2)
+    try:
+        for rgb, path in zip(it, paths, strict=True):
+            save_jpeg(path, rgb, CAMERA)
+            done += 1
+            progress(done, len(jobs))
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+
+
+def _pose_json(pose: Pose) -> dict:
+    return {
+        "cam_from_world": pose.to_json(),
+        "position": [round(float(v), 6) for v in pose.center],
+        "heading_deg": round(pose.heading_deg, 4),
+    }
+
+
+def _sees(pose: Pose, point: np.ndarray, max_dist: float = 6.0) -> bool:
+    p = pose.R @ point + pose.t
+    if p[2] <= 0.5 or p[2] > max_dist:
+        return False
+    uv = CAMERA.project(p[None])[0]
+    return 0.2 * CAMERA.width < uv[0] < 0.8 * CAMERA.width and 0.2 * CAMERA.height < uv[1] < 0.85 * CAMERA.height
+
+
+def make_queries(scene: lay.Scene, shots, size: str, rng) -> list[Query]:
+    counts = QUERY_COUNTS[size]
+    out: list[Query] = []
+    bases = [s.pose for s in shots]
+
+    def pick(pred=lambda p: True) -> Pose:
+        cands = [p for p in bases if pred(p)]
+        return cands[int(rng.integers(len(cands)))]
+
+    def add(variant: str, positive: bool, pose: Pose, room: str = scene.name) -> None:
+        out.append(Query(f"q{len(out):03d}_{variant}.jpg", variant, positive, pose, room))
+
+    for variant in ("mapping", "lighting", "blur"):
+        for _ in range(counts[variant]):
+            pose = None
+            while pose is None:
+                pose = perturbed(scene, pick(), rng, 0.18, (1.0, 5.0))
+            add(variant, True, pose)
+    for _ in range(counts["novel"]):
+        pose = None
+        while pose is None:
+            pose = perturbed(scene, pick(), rng, 1.0, (20.0, 35.0), pitch=(-12.0, 8.0))
+            if pose is not None and min(np.linalg.norm(pose.center - b.center) for b in bases) < 0.4:
+                pose = None
+        add("novel", True, pose)
+    label = scene.movable[0]
+    moved = next(b for b in scene.with_moved_object().boxes if b.label == label)
+    target = (np.array(moved.min) + np.array(moved.max)) / 2
+    for _ in range(counts["moved"]):
+        pose = None
+        while pose is None:
+            pose = perturbed(scene, pick(lambda p: _sees(p, target)), rng, 0.18, (1.0, 5.0))
+        add("moved", True, pose)
+    # Negatives: an unmapped room, and close-ups of bare wall.
+    ann = lay.annex()
+    while sum(q.variant == "outside" for q in out) < counts["outside"]:
+        c = (rng.uniform(1.0, ann.width - 1.0), 1.55, rng.uniform(1.0, ann.depth - 1.0))
+        if lay.free_of_obstacles(ann, c[0], c[2], CLEARANCE):
+            add("outside", False, look_pose(c, rng.uniform(-180, 180), rng.uniform(-5, 2)), ann.name)
+    spans = list(scene.blank_spans)
+    for k in range(counts["blank"]):
+        wall, a, b = spans[k % len(spans)]
+        s = rng.uniform(a + 0.5, b - 0.5)
+        # Spans are along the face's texture columns (layout.face_frame): +z from z = 0 on
+        # the east wall, +x from x = -0.2 (the wall box's corner) on the south wall.
+        if wall == "wall_east":
+            c, heading = (scene.width - 0.6, 1.45, s), 0.0
+        else:
+            c, heading = (s - 0.2, 1.45, 0.6), -90.0
+        add("blank", False, look_pose(c, heading + rng.uniform(-6, 6), rng.uniform(-4, 4)))
+    return out
+
+
+def route_cases(scene: lay.Scene, n: int, rng) -> list[dict]:
+    free = free_space(scene.room, [b.footprint for b in scene.obstacles], AGENT_RADIUS)
+    graph = VisibilityGraph.build(free)
+    cases: list[dict] = []
+    minx, minz, maxx, maxz = free.bounds
+    while len(cases) < n:
+        a = np.array([rng.uniform(minx, maxx), rng.uniform(minz, maxz)])
+        b = np.array([rng.uniform(minx, maxx), rng.uniform(minz, maxz)])
+        if np.linalg.norm(a - b) < 3.0:
+            continue
+        if not all(lay.free_of_obstacles(scene, *p, AGENT_RADIUS + 0.05) for p in (a, b)):
+            continue
+        length, path = graph.shortest(a, b)
+        if not math.isfinite(length):
+            continue
+        cases.append(
+            {
+                "id": f"r{len(cases):02d}",
+                "from": [round(a[0], 4), 0.0, round(a[1], 4)],
+                "to": [round(b[0], 4), 0.0, round(b[1], 4)],
+                "agent_radius_m": AGENT_RADIUS,
+                "length_m": round(length, 5),
+                "path": [[round(x, 5), 0.0, round(z, 5)] for x, z in path],
+            }
+        )
+    return cases
+
+
+def floorplan_geojson(scene: lay.Scene) -> dict:
+    def feat(geom, props):
+        return {"type": "Feature", "geometry": geom.__geo_interface__, "properties": props}
+
+    feats = [feat(scene.room, {"kind": "boundary"})]
+    for b in scene.obstacles:
+        feats.append(feat(b.footprint, {"kind": "obstacle", "label": b.label, "object": b.kind, "height_m": round(b.max[1], 3)}))
+    feats.append(feat(scene.walkable(), {"kind": "walkable"}))
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".part")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _bar(label: str):
+    def progress(i: int, n: int) -> None:
+        if i == n or i % max(1, n // 5) == 0:
+            _log(f"  {label}: {i}/{n}")
+
+    return progress
+
+
+def generate(out: str | os.PathLike, seed: int = 1, size: str = "small", workers: int | None = None, contact_sheet: bool = True) -> dict:
+    """Render the scene into `out`; returns the contents of ground_truth/scene.json.
+    An existing complete render for the same seed and size is reused."""
+    out = Path(out)
+    meta_path = out / "ground_truth" / "scene.json"
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if meta.get("schema") == SCHEMA and meta.get("seed") == seed and meta.get("size") == size:
+            _log(f"scene: reusing the render in {out}")
+            return meta
+    if size not in QUERY_COUNTS:
+        raise ValueError(f"unknown scene size {size!r}: small or full")
+    workers = workers or min(2, os.cpu_count() or 1)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for d in ("images", "queries", "ground_truth"):
+        (out / d).mkdir(parents=True, exist_ok=True)
+    scene = lay.library(size)
+    rng = np.random.default_rng([seed, 7])
+    shots = mapping_walk(scene, size, rng)
+    queries = make_queries(scene, shots, size, rng)
+    _RENDERERS["main"] = Renderer(scene, seed)
+    _RENDERERS["moved"] = Renderer(scene.with_moved_object(), seed)
+    _RENDERERS["annex"] = Renderer(lay.annex(), seed + 1000)
+    timings["textures"] = time.perf_counter() - t0
+
+    _log(f"scene: rendering {len(shots)} mapping photos of {scene.name} into {out}")
+    t1 = time.perf_counter()
+    names = [f"{i:04d}.jpg" for i in range(len(shots))]
+    jobs = [("main", s.pose.R, s.pose.t, Lighting(), [seed, 1, i], None) for i, s in enumerate(shots)]
+    _render_all(jobs, [out / "images" / n for n in names], workers, _bar("mapping photos"))
+    timings["mapping_photos"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    dim = Lighting(gain=0.7, ambient=0.55, lamp=0.45, tint=(1.0, 0.86, 0.68), lamps_off=(0, 2, 5))
+    qjobs = []
+    for i, q in enumerate(queries):
+        key = {"moved": "moved", "outside": "annex"}.get(q.variant, "main")
+        light = dim if q.variant == "lighting" else Lighting()
+        qjobs.append((key, q.pose.R, q.pose.t, light, [seed, 2, i], "blur" if q.variant == "blur" else None))
+    _render_all(qjobs, [out / "queries" / q.name for q in queries], workers, _bar("query photos"))
+    timings["query_photos"] = time.perf_counter() - t2
+
+    t3 = time.perf_counter()
+    gt = out / "ground_truth"
+    _write_json(gt / "images.json", [{"name": n, **_pose_json(s.pose), "segment": s.segment} for n, s in zip(names, shots, strict=True)])
+    _write_json(gt / "queries.json", [{"name": q.name, "variant": q.variant, "positive": q.positive, "room": q.room, **_pose_json(q.pose)} for q in queries])
+    _write_json(gt / "floorplan.geojson", floorplan_geojson(scene))
+    _write_json(gt / "boxes.json", [b.to_json() for b in scene.boxes])
+    gcp_idx = np.linspace(0, len(shots) - 1, GCP_COUNT + 2)[1:-1].round().astype(int)
+    with open(gt / "gcp.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "x", "y", "z"])
+        for i in gcp_idx:
+            w.writerow([names[i], *(f"{v:.4f}" for v in shots[i].pose.center)])
+    _write_json(gt / "routes.json", route_cases(scene, ROUTE_COUNTS[size], rng))
+    timings["ground_truth"] = time.perf_counter() - t3
+    timings["total"] = time.perf_counter() - t0
+    meta = {
+        "schema": SCHEMA,
+        "seed": seed,
+        "size": size,
+        "scene": scene.name,
+        "room": {"width_m": scene.width, "depth_m": scene.depth, "height_m": scene.height},
+        "camera": {
+            "model": "SIMPLE_RADIAL",
+            "width": CAMERA.width,
+            "height": CAMERA.height,
+            "params": CAMERA.params,
+            "focal_length_mm": round(CAMERA.f * SENSOR_WIDTH_MM / CAMERA.width, 3),
+            "focal_length_35mm": round(CAMERA.f / max(CAMERA.width, CAMERA.height) * 36.0),
+            "make": MAKE,
+            "model_name": MODEL,
+        },
+        "agent_radius_m": AGENT_RADIUS,
+        "camera_clearance_m": CLEARANCE,
+        "counts": {"images": len(shots), "queries": len(queries), "gcps": GCP_COUNT},
+        "timings_s": {k: round(v, 2) for k, v in timings.items()},
+    }
+    if contact_sheet:
+        from pipeline.scene.contact_sheet import write_contact_sheet
+
+        write_contact_sheet(out, out / "contact_sheet.png")
+    _RENDERERS.clear()
+    _write_json(meta_path, meta)  # last: its presence marks a complete render
+    _log(f"scene: {len(shots)} photos and {len(queries)} queries in {timings['total']:.1f} s")
+    return meta

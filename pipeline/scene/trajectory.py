@@ -1,0 +1,123 @@
+"""The photographer's walk (the study's protocol) and the query views.
+
+Mapping: a loop one way, the same loop the other way, then up and down the aisles; steps of
+0.6-1.0 m, a photo every 15 degrees while turning on the spot, the camera at 1.4-1.7 m and
+turned 45 degrees off the walking direction towards what is being mapped.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.geometry import Pose, look_pose
+from pipeline.scene.layout import Scene, angle_wrap, free_of_obstacles
+
+TURN_STEP = 15.0
+CLEARANCE = 0.3
+
+
+@dataclass(frozen=True)
+class Shot:
+    pose: Pose
+    segment: str
+
+
+class Walker:
+    def __init__(self, scene: Scene, rng: np.random.Generator):
+        self.scene, self.rng = scene, rng
+        self.shots: list[Shot] = []
+        self.phase = rng.uniform(0, 2 * math.pi)
+        self.heading: float | None = None
+
+    def _height(self) -> float:
+        self.phase += self.rng.uniform(0.2, 0.5)
+        return 1.55 + 0.12 * math.sin(self.phase)
+
+    def shoot(self, x: float, z: float, heading: float, segment: str) -> None:
+        if not free_of_obstacles(self.scene, x, z, CLEARANCE):
+            raise ValueError(f"camera at ({x:.2f}, {z:.2f}) is not in free space")
+        pitch = self.rng.uniform(-7, 1)
+        roll = self.rng.uniform(-1.5, 1.5)
+        pose = look_pose((x, self._height(), z), heading, pitch, roll)
+        self.shots.append(Shot(pose, segment))
+        self.heading = heading
+
+    def turn_to(self, x: float, z: float, heading: float, segment: str, direction: int = 0) -> None:
+        """Turn on the spot to `heading`, a photo every ~15 degrees of turn."""
+        if self.heading is None:
+            self.shoot(x, z, heading, segment)
+            return
+        delta = angle_wrap(heading - self.heading)
+        if direction and np.sign(delta) != direction and abs(delta) > 1e-6:
+            delta += 360.0 * direction
+        n = int(math.ceil(abs(delta) / TURN_STEP - 1e-9))
+        start = self.heading
+        for k in range(1, n + 1):
+            self.shoot(x, z, angle_wrap(start + delta * k / n), segment)
+
+    def walk(self, path: list[tuple[float, float]], offset: float, segment: str, closed=False) -> None:
+        """Walk a polyline, camera turned `offset` degrees off the walking direction (positive
+        turns towards +heading), turning on the spot at each corner."""
+        pts = [np.array(p, float) for p in path]
+        if closed:
+            pts.append(pts[0])
+        for a, b in zip(pts[:-1], pts[1:], strict=True):
+            d = b - a
+            length = float(np.linalg.norm(d))
+            walk_heading = math.degrees(math.atan2(d[1], d[0]))
+            self.turn_to(a[0], a[1], angle_wrap(walk_heading + offset), segment)
+            s = 0.0
+            while True:
+                s += self.rng.uniform(0.6, 1.0)
+                if s > length - 0.3:
+                    break
+                p = a + d * (s / length)
+                self.shoot(p[0], p[1], angle_wrap(walk_heading + offset), segment)
+        self.turn_to(pts[-1][0], pts[-1][1], self.heading, segment)
+
+
+def _rect(x0, z0, x1, z1):
+    # Counter-clockwise in the (x, z) plane as plotted with z up.
+    return [(x0, z0), (x1, z0), (x1, z1), (x0, z1)]
+
+
+def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot]:
+    w = Walker(scene, rng)
+    W, D = scene.width, scene.depth
+    if size == "small":
+        m = 1.5
+        # One clockwise loop looking in at the furniture and across at the far walls.
+        w.walk(_rect(m, m, W - m, D - m)[::-1], -50.0, "loop_cw", closed=True)
+        return w.shots
+    m = 1.5
+    loop = _rect(m, m, W - m, D - m)
+    w.walk(loop, -45.0, "loop_ccw", closed=True)
+    w.walk(loop[::-1], -45.0, "loop_cw", closed=True)
+    # The aisles between and beside the bookcases, up one side and back down the other.
+    shelf_x = sorted(b.min[0] for b in scene.boxes if b.label.startswith("shelf_"))
+    aisles = [x + 0.5 + 0.85 for x in shelf_x[:-1]]
+    z_south, z_north = 2.4, 10.6
+    za, zb = z_south, z_north
+    for k, x in enumerate(aisles):
+        w.walk([(x, za), (x, zb)], 50.0, "aisle")
+        w.walk([(x, zb), (x, za)], 50.0, "aisle")
+        if k + 1 < len(aisles):
+            w.walk([(x, za), (aisles[k + 1], za)], 0.0, "transit")
+    return w.shots
+
+
+def perturbed(scene: Scene, base: Pose, rng, max_shift: float, yaw: tuple[float, float], pitch=(-6.0, 3.0)) -> Pose | None:
+    """A view near `base`: shifted up to max_shift in plan, turned by a yaw in `yaw` (deg,
+    either sign), or None when that spot is not free."""
+    for _ in range(50):
+        ang = rng.uniform(0, 2 * math.pi)
+        r = rng.uniform(0.3 * max_shift, max_shift)
+        c = base.center + np.array([r * math.cos(ang), rng.uniform(-0.05, 0.05), r * math.sin(ang)])
+        if not free_of_obstacles(scene, c[0], c[2], CLEARANCE):
+            continue
+        dyaw = rng.uniform(*yaw) * rng.choice([-1, 1])
+        return look_pose(c, angle_wrap(base.heading_deg + dyaw), rng.uniform(*pitch), rng.uniform(-2, 2))
+    return None
