@@ -84,3 +84,25 @@ def s3_endpoint(tmp_path_factory) -> Iterator[str]:
         yield f"127.0.0.1:{port}"
     finally:
         stop_proc(proc)
+
+
+SCENES = ROOT / "data" / "scenes"
+
+
+def _scene(size: str, seed: int = 1) -> Path:
+    """A rendered scene under data/scenes/<size>-<seed>, rendered on first use and reused
+    afterwards (the render is deterministic for a seed)."""
+    from pipeline.scene.generate import generate
+
+    out = SCENES / f"{size}-{seed}"
+    generate(out, seed=seed, size=size)
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_scene() -> Path:
+    """The small rendered scene (seed 1): images/, queries/, ground_truth/ (docs/scene.md)."""
+    return _scene("small", 1)
+
+
+DATASETS = ROOT.parent / "shared" / "datasets"
