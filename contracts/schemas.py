@@ -76,7 +76,6 @@ class BuildJobMessage(BaseModel):
     photoset_id: str
     photo_keys: list[str] = Field(min_length=1)
     gcp_key: str | None = None
-    options: dict[str, Any] = {}
 
     @field_validator("map_id")
     @classmethod

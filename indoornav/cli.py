@@ -16,6 +16,7 @@ COMMANDS = [
     "scene",
     "demo",
     "localize",
+    "serve",
 ]
 
 

@@ -106,3 +106,105 @@ def small_scene() -> Path:
 
 
 DATASETS = ROOT.parent / "shared" / "datasets"
+
+
+# --- services stack (tests/test_services*.py, tests/test_dashboard*.py) ----------------
+
+
+class SvcStack:
+    """Redis, the S3 server, a Celery worker and the gateway, as `indoornav serve` runs
+    them, with the store on S3."""
+
+    def __init__(self, base_url: str, env: dict[str, str], logs: dict[str, Path]):
+        self.base_url = base_url
+        self.env = env
+        self.logs = logs
+
+    def tail(self, name: str, n: int = 40) -> str:
+        lines = self.logs[name].read_text(errors="replace").splitlines()
+        return "\n".join(lines[-n:])
+
+    def upload(self, map_id: str, photos: list[tuple[str, bytes]], gcp: bytes | None = None,
+               mode: str = "build"):  # fmt: skip
+        import httpx
+
+        files = [("photos", (name, data, "image/jpeg")) for name, data in photos]
+        if gcp is not None:
+            files.append(("gcp", ("gcp.csv", gcp, "text/csv")))
+        return httpx.post(
+            f"{self.base_url}/v1/maps/{map_id}/photosets", files=files, data={"mode": mode},
+            timeout=120,
+        )  # fmt: skip
+
+    def wait_job(self, job_id: str, timeout: float = 900.0) -> dict:
+        import httpx
+
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            job = httpx.get(f"{self.base_url}/v1/jobs/{job_id}", timeout=10).json()
+            if job["state"] in ("succeeded", "failed"):
+                return job
+            time.sleep(0.5)
+        raise AssertionError(f"job {job_id} not finished in {timeout} s:\n{self.tail('worker')}")
+
+
+@pytest.fixture(scope="session")
+def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
+    import httpx
+
+    d = tmp_path_factory.mktemp("svc")
+    env = {
+        **os.environ,
+        "RAY_AUTH_MODE": "disabled",
+        "INDOORNAV_HOME": str(d / "home"),
+        "INDOORNAV_STORE": "s3",
+        "INDOORNAV_S3_ENDPOINT": s3_endpoint,
+        "INDOORNAV_S3_ACCESS_KEY": "test",
+        "INDOORNAV_S3_SECRET_KEY": "test",
+        "INDOORNAV_S3_BUCKET": "svc-e2e",
+        "INDOORNAV_REDIS_URL": redis_url,
+        "INDOORNAV_VERSION_POLL_S": "0.2",
+    }
+    logs = {"worker": d / "worker.log", "gateway": d / "gateway.log"}
+    port = free_port()
+    procs = []
+    with open(logs["worker"], "wb") as wlog, open(logs["gateway"], "wb") as glog:
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
+             "--pool", "solo", "-Q", "indoornav", "-n", f"test-{os.getpid()}@%h",
+             "--without-gossip", "--without-mingle", "-l", "INFO"],
+            cwd=ROOT, env=env, stdout=wlog, stderr=subprocess.STDOUT,
+        ))  # fmt: skip
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
+             "--port", str(port)],
+            cwd=ROOT, env=env, stdout=glog, stderr=subprocess.STDOUT,
+        ))  # fmt: skip
+    stack = SvcStack(f"http://127.0.0.1:{port}", env, logs)
+    try:
+        wait_port(port, procs[1], "gateway")
+        httpx.get(stack.base_url + "/healthz", timeout=10).raise_for_status()
+        yield stack
+    finally:
+        for p in reversed(procs):
+            stop_proc(p, timeout=30)
+
+
+@pytest.fixture(scope="session")
+def svc_build_job(svc_stack, small_scene) -> dict:
+    """The small scene uploaded (plus one corrupt photo) and its build job queued: the
+    dashboard test watches it run, the end-to-end test uses its map."""
+    photos = [(p.name, p.read_bytes()) for p in sorted((small_scene / "images").glob("*.jpg"))]
+    photos.append(("zz_corrupt.jpg", b"\xff\xd8\xff\xe0 this is not a photo"))
+    gcp = (small_scene / "ground_truth" / "gcp.csv").read_bytes()
+    r = svc_stack.upload("small", photos, gcp=gcp)
+    assert r.status_code == 202, r.text
+    return {**r.json(), "photos_sent": len(photos)}
+
+
+@pytest.fixture(scope="session")
+def svc_built_map(svc_stack, svc_build_job) -> dict:
+    """The finished build job of svc_build_job (waits for it)."""
+    job = svc_stack.wait_job(svc_build_job["job_id"])
+    assert job["state"] == "succeeded", f"{job['error']}\n{svc_stack.tail('worker')}"
+    return job

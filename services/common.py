@@ -1,0 +1,176 @@
+"""What the services share among themselves: settings, store, job records and the cache of
+map versions. Each service works alone too (`uvicorn services.route.app:app`).
+
+A service never holds a map version it was started with: `MapVersions.current()` looks at
+the CURRENT pointer at most every `version_poll_s`, and loaded objects (a localiser, a
+navigation mesh) are keyed by version, so a newly published version is picked up by the
+next request without a restart, while requests in flight finish on the old one.
+"""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+from fastapi import Depends, HTTPException
+
+from contracts.queue import JobQueue, JobRecords, LocalizationStatsRecorder, redis_client
+from contracts.schemas import check_map_id
+from contracts.settings import Settings, get_settings
+from contracts.storage import NotFound, ObjectStore, open_store
+
+T = TypeVar("T")
+
+
+class NotAvailable(HTTPException):
+    """A part of the pipeline this version does not have: 503, never a made-up answer."""
+
+    def __init__(self, what: str, why: str = ""):
+        detail = f"{what} is not available in this version"
+        if why:
+            detail += f" ({why})"
+        super().__init__(status_code=503, detail=detail)
+
+
+def valid_map_id(map_id: str) -> str:
+    try:
+        return check_map_id(map_id)
+    except ValueError as exc:
+        raise HTTPException(status_code=400, detail=str(exc)) from None
+
+
+def mapbundle_module():
+    """pipeline.mapbundle (the map helper's publish/current/fetch), or a 503."""
+    try:
+        from pipeline import mapbundle
+    except ImportError as exc:
+        raise NotAvailable("map bundles", str(exc)) from None
+    return mapbundle
+
+
+@dataclass
+class _Loaded:
+    version: str
+    value: Any
+
+
+@dataclass
+class MapVersions:
+    """Current version per map, bundles fetched to local disk, objects loaded from them."""
+
+    store: ObjectStore
+    cache_dir: Path
+    poll_s: float = 1.0
+    _current: dict[str, tuple[float, str | None]] = field(default_factory=dict)
+    _loaded: dict[tuple[str, str], _Loaded] = field(default_factory=dict)
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+    _load_locks: dict[tuple[str, str], threading.Lock] = field(default_factory=dict)
+
+    def current(self, map_id: str) -> str | None:
+        now = time.monotonic()
+        hit = self._current.get(map_id)
+        if hit is not None and now - hit[0] < self.poll_s:
+            return hit[1]
+        version = mapbundle_module().current(self.store, map_id)
+        self._current[map_id] = (now, version)
+        return version
+
+    def require_current(self, map_id: str) -> str:
+        version = self.current(map_id)
+        if version is None:
+            raise HTTPException(
+                status_code=404, detail=f"map {map_id!r} has no published version yet"
+            )
+        return version
+
+    def bundle_dir(self, map_id: str, version: str) -> Path:
+        """The version's bundle on local disk, fetched once (a marker says it is whole)."""
+        dest = self.cache_dir / map_id / version
+        marker = dest / ".fetched"
+        if marker.exists():
+            return dest
+        with self._lock_for((map_id, "fetch:" + version)):
+            if marker.exists():
+                return dest
+            part = dest.with_name(dest.name + ".part")
+            shutil.rmtree(part, ignore_errors=True)
+            mapbundle_module().fetch(self.store, map_id, version, part)
+            shutil.rmtree(dest, ignore_errors=True)
+            part.rename(dest)
+            marker.write_text(version)
+        return dest
+
+    def _lock_for(self, key: tuple[str, str]) -> threading.Lock:
+        with self._lock:
+            return self._load_locks.setdefault(key, threading.Lock())
+
+    def loaded(self, map_id: str, kind: str, load: Callable[[Path, str], T]) -> tuple[str, T]:
+        """`load(bundle_dir, version)` once per (map, kind, version); the newest wins."""
+        version = self.require_current(map_id)
+        key = (map_id, kind)
+        hit = self._loaded.get(key)
+        if hit is not None and hit.version == version:
+            return hit.version, hit.value
+        with self._lock_for(key):
+            hit = self._loaded.get(key)
+            if hit is not None and hit.version == version:
+                return hit.version, hit.value
+            value = load(self.bundle_dir(map_id, version), version)
+            # One assignment: readers see the old or the new version, never a mix.
+            self._loaded[key] = _Loaded(version, value)
+            return version, value
+
+
+@lru_cache
+def get_store() -> ObjectStore:
+    return open_store(get_settings())
+
+
+@lru_cache
+def get_versions() -> MapVersions:
+    s = get_settings()
+    return MapVersions(get_store(), s.scratch / "service-cache", poll_s=s.version_poll_s)
+
+
+@lru_cache
+def get_queue() -> JobQueue:
+    return JobQueue(get_settings())
+
+
+@lru_cache
+def get_records() -> JobRecords:
+    return JobRecords.from_settings(get_settings())
+
+
+@lru_cache
+def get_loc_stats() -> LocalizationStatsRecorder:
+    return LocalizationStatsRecorder(redis_client(get_settings()))
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[ObjectStore, Depends(get_store)]
+VersionsDep = Annotated[MapVersions, Depends(get_versions)]
+QueueDep = Annotated[JobQueue, Depends(get_queue)]
+RecordsDep = Annotated[JobRecords, Depends(get_records)]
+LocStatsDep = Annotated[LocalizationStatsRecorder, Depends(get_loc_stats)]
+MapIdDep = Annotated[str, Depends(valid_map_id)]
+
+
+def map_exists(store: ObjectStore, map_id: str) -> bool:
+    prefix = f"maps/{map_id}/"
+    return next(iter(store.list(prefix)), None) is not None
+
+
+def read_json_object(store: ObjectStore, key: str, default: T) -> T | Any:
+    import json
+
+    try:
+        return json.loads(store.get_bytes(key))
+    except NotFound:
+        return default

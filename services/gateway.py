@@ -1,0 +1,57 @@
+"""Every service behind one address: what `indoornav serve` runs.
+
+The services stay separate apps (each runs alone with uvicorn); the gateway includes
+their routers, so one OpenAPI document at /docs describes the whole API.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from fastapi.responses import RedirectResponse
+
+from services.api.app import router as api_router
+from services.common import get_records, get_store
+from services.dashboard.app import router as dashboard_router
+from services.localize.app import LOCALIZERS
+from services.localize.app import router as localize_router
+from services.route.app import router as route_router
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    yield
+    LOCALIZERS.close()
+
+
+def create_app() -> FastAPI:
+    app = FastAPI(
+        title="indoornav",
+        version="1",
+        description="Indoor navigation from smartphone photos: uploads, jobs, maps, "
+        "localisation, routes, and the operator dashboard (/dashboard/).",
+        lifespan=lifespan,
+    )
+    # Grouped by service, as they would run apart.
+    app.include_router(localize_router)
+    app.include_router(route_router)
+    app.include_router(api_router)
+    app.include_router(dashboard_router)
+
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/dashboard/")
+
+    @app.get("/healthz")
+    def healthz() -> dict[str, str]:
+        """The store and Redis answer."""
+        next(iter(get_store().list("maps/")), None)
+        get_records().r.ping()
+        return {"status": "ok"}
+
+    return app
+
+
+app = create_app()

@@ -1,0 +1,200 @@
+"""Reading maps for the services: versions and statistics from the store, POIs, exports,
+and the operator's top view. Everything here reads what pipeline/ wrote; nothing rebuilds.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Any
+
+from fastapi import HTTPException
+
+from contracts.schemas import PoiCreate, PoiPublic
+from contracts.storage import NotFound, ObjectStore
+from services.common import MapVersions, NotAvailable, mapbundle_module
+
+
+def map_ids(store: ObjectStore) -> list[str]:
+    ids = set()
+    for key in store.list("maps/"):
+        parts = key.split("/")
+        if len(parts) >= 3:
+            ids.add(parts[1])
+    return sorted(ids)
+
+
+def current_version(store: ObjectStore, map_id: str) -> str | None:
+    return mapbundle_module().current(store, map_id)
+
+
+def version_ids(store: ObjectStore, map_id: str) -> list[str]:
+    return mapbundle_module().versions(store, map_id)
+
+
+def summary(store: ObjectStore, map_id: str, version: str) -> dict[str, Any]:
+    mb = mapbundle_module()
+    try:
+        return json.loads(store.get_bytes(f"maps/{map_id}/versions/{version}/{mb.STATS}"))
+    except NotFound:
+        return {}
+
+
+def photo_keys(store: ObjectStore, map_id: str) -> list[str]:
+    return list(store.list(f"maps/{map_id}/photos/"))
+
+
+# --- POIs ------------------------------------------------------------------------------
+
+_poi_lock = threading.Lock()
+
+
+def _operator_key(map_id: str) -> str:
+    # Beside the versions, not in one: an operator's POIs survive rebuilds.
+    return f"maps/{map_id}/pois.json"
+
+
+def operator_pois(store: ObjectStore, map_id: str) -> list[PoiPublic]:
+    try:
+        raw = json.loads(store.get_bytes(_operator_key(map_id)))
+    except NotFound:
+        return []
+    return [PoiPublic(**p, source="operator") for p in raw]
+
+
+def put_operator_poi(store: ObjectStore, map_id: str, poi: PoiCreate) -> PoiPublic:
+    with _poi_lock:
+        pois = {p.id: p for p in operator_pois(store, map_id)}
+        pois[poi.id] = PoiPublic(**poi.model_dump(), source="operator")
+        body = [p.model_dump(mode="json", exclude={"source"}) for p in pois.values()]
+        store.put_bytes(_operator_key(map_id), json.dumps(body, indent=1).encode())
+    return pois[poi.id]
+
+
+def map_pois(versions: MapVersions, map_id: str) -> list[PoiPublic]:
+    """POIs the navigation build derived for the current version (none if it has none)."""
+    version = versions.current(map_id)
+    if version is None:
+        return []
+    nav = navigation_of(versions, map_id)
+    return [
+        PoiPublic(id=p["id"], name=p.get("name", p["id"]), position=p["position"], source="map")
+        for p in nav.pois()
+    ]
+
+
+def pois(store: ObjectStore, versions: MapVersions, map_id: str) -> list[PoiPublic]:
+    """Operator POIs override map POIs of the same id."""
+    try:
+        derived = map_pois(versions, map_id)
+    except NotAvailable:
+        derived = []
+    merged = {p.id: p for p in derived}
+    merged.update({p.id: p for p in operator_pois(store, map_id)})
+    return list(merged.values())
+
+
+def find_poi(store: ObjectStore, versions: MapVersions, map_id: str, poi_id: str) -> PoiPublic:
+    for p in pois(store, versions, map_id):
+        if p.id == poi_id:
+            return p
+    raise HTTPException(status_code=404, detail=f"map {map_id!r} has no POI {poi_id!r}")
+
+
+# --- navigation and exports ------------------------------------------------------------
+
+
+def navigation_of(versions: MapVersions, map_id: str):
+    """The current version's navigation (query side), loaded once per version."""
+    try:
+        from pipeline.navigation.service import Navigation, NavigationMissing
+    except ImportError as exc:
+        raise NotAvailable("navigation", str(exc)) from None
+
+    def load(bundle: Path, version: str):
+        try:
+            return Navigation.load(bundle, version=version)
+        except NavigationMissing as exc:
+            raise NotAvailable(
+                f"navigation of map {map_id!r} version {version}", str(exc)
+            ) from None
+
+    return versions.loaded(map_id, "navigation", load)[1]
+
+
+def export_file(versions: MapVersions, map_id: str, name: str) -> tuple[str, Path]:
+    """(version, local file) of an export of the current version, made once per version."""
+    version = versions.require_current(map_id)
+    bundle = versions.bundle_dir(map_id, version)
+    out = bundle.parent / f"{version}.exports" / name
+    if out.exists():
+        return version, out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".part")
+    if name == "cloud.ply":
+        import pycolmap
+
+        mb = mapbundle_module()
+        pycolmap.Reconstruction(bundle / mb.MODEL_DIR).export_PLY(str(tmp))
+    else:
+        nav = navigation_of(versions, map_id)
+        nav.export(name, tmp)
+    tmp.replace(out)
+    return version, out
+
+
+# --- top view --------------------------------------------------------------------------
+
+
+def top_view(versions: MapVersions, map_id: str) -> dict[str, Any]:
+    """The dashboard's top view of the current version (cached per version)."""
+
+    def load(bundle: Path, version: str) -> dict[str, Any]:
+        import numpy as np
+        import pycolmap
+
+        from pipeline.qa import top_view as qa_top_view
+
+        mb = mapbundle_module()
+        rec = pycolmap.Reconstruction(bundle / mb.MODEL_DIR)
+        pts = np.array([p.xyz for p in rec.points3D.values()]).reshape(-1, 3)
+        names, centres, dirs = [], [], []
+        for img in rec.images.values():
+            if not img.has_pose:
+                continue
+            pose = img.cam_from_world()
+            R = pose.rotation.matrix()
+            names.append(img.name)
+            centres.append(img.projection_center())
+            dirs.append(R[2, :])  # the camera's +z axis (forward) in world coordinates
+        tv = qa_top_view(pts, np.array(centres), np.array(dirs), names)
+        stats = json.loads((bundle / mb.STATS).read_text()) if (bundle / mb.STATS).exists() else {}
+        tv["metric"] = stats.get("metric")
+        tv["map_version"] = version
+        tv["obstacles"], tv["boundary"] = _floorplan_outlines(versions, map_id)
+        return tv
+
+    return versions.loaded(map_id, "topview", load)[1]
+
+
+def _floorplan_outlines(versions: MapVersions, map_id: str) -> tuple[list, list]:
+    try:
+        nav = navigation_of(versions, map_id)
+    except NotAvailable:
+        return [], []
+    gj = nav.floorplan_geojson()
+    obstacles, boundary = [], []
+    for f in gj.get("features", []):
+        kind = f.get("properties", {}).get("kind")
+        geom = f.get("geometry", {})
+        rings = []
+        if geom.get("type") == "Polygon":
+            rings = [geom["coordinates"][0]]
+        elif geom.get("type") == "MultiPolygon":
+            rings = [poly[0] for poly in geom["coordinates"]]
+        if kind == "obstacle":
+            obstacles.extend(rings)
+        elif kind == "boundary":
+            boundary.extend(rings)
+    return obstacles, boundary

@@ -1,0 +1,13 @@
+"""The worker's Celery app: the queue configuration of contracts.queue plus our tasks."""
+
+from __future__ import annotations
+
+from contracts.queue import make_celery
+from contracts.settings import get_settings
+from workers import tasks
+
+app = make_celery(get_settings(), main="indoornav-worker")
+tasks.register(app)
+# Ray (used by the map build) needs real stdout/stderr file descriptors: Celery's logging
+# proxies have none.
+app.conf.worker_redirect_stdouts = False

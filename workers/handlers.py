@@ -1,0 +1,362 @@
+"""Plain job handlers: fetch the photos, build or grow the map, build its navigation,
+publish the version. Called by workers.tasks; tests may call them directly.
+
+Every step is idempotent so that a retried or redelivered job is safe:
+- the job's scratch directory is keyed by job id; a photo already downloaded is kept;
+- a step that finished leaves a marker (`<step>.done`) and is skipped on the next attempt;
+- a published job leaves `maps/{map}/jobs/{job_id}.json` in the store, and a redelivered
+  message of such a job answers with the recorded result instead of publishing again.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from PIL import Image
+
+from contracts.queue import JobRecords
+from contracts.schemas import BuildJobMessage, NavigationJobMessage
+from contracts.settings import Settings
+from contracts.storage import NotFound, ObjectStore, open_store
+
+
+class JobFailed(Exception):
+    """The job cannot succeed (bad input, or the pipeline says no); the text says why."""
+
+
+@dataclass
+class JobContext:
+    records: JobRecords
+    job_id: str
+
+    def log(self, line: str) -> None:
+        self.records.log(self.job_id, line)
+
+    def stage(self, name: str, progress: float, line: str | None = None) -> None:
+        self.records.progress(self.job_id, name, progress, line)
+
+    def span(self, name: str, lo: float, hi: float) -> Callable[..., None]:
+        """A progress callback for one pipeline stage, mapped onto [lo, hi] of the job.
+
+        Accepts `(fraction)`, `(fraction, message)` or `(stage, fraction, message)`, which
+        covers the pipeline's callbacks without the pipeline knowing about jobs.
+        """
+        last = [0.0]
+
+        def report(*args: Any) -> None:
+            sub, frac, msg = name, 0.0, None
+            if len(args) == 1:
+                frac = args[0]
+            elif len(args) == 2:
+                frac, msg = args
+            elif len(args) >= 3:
+                sub, frac, msg = args[0], args[1], args[2]
+            frac = min(1.0, max(0.0, float(frac)))
+            p = lo + (hi - lo) * frac
+            # Write every line, but throttle bare progress ticks to a useful rate.
+            now = time.monotonic()
+            if msg or now - last[0] > 0.25 or frac >= 1.0:
+                last[0] = now
+                stage = name if sub == name else f"{name}:{sub}"
+                self.stage(stage, p, str(msg) if msg else None)
+
+        return report
+
+
+def _marker(work: Path, step: str) -> Path:
+    return work / f"{step}.done"
+
+
+def _published_key(map_id: str, job_id: str) -> str:
+    return f"maps/{map_id}/jobs/{job_id}.json"
+
+
+def check_photo(data: bytes) -> str | None:
+    """None when the bytes decode as a photo, else why not."""
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            im.verify()
+        # verify() does not decode pixels: a truncated file passes it, load() does not.
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            if im.width < 16 or im.height < 16:
+                return f"too small ({im.width}x{im.height})"
+    except Exception as exc:
+        return f"not a readable image ({type(exc).__name__}: {exc})"
+    return None
+
+
+def fetch_photos(
+    store: ObjectStore, keys: list[str], dest: Path, ctx: JobContext, lo: float, hi: float
+) -> tuple[list[Path], list[dict[str, str]]]:
+    """Download the photo set (keeping what an earlier attempt got) and check each photo.
+
+    A corrupt photo is reported in the log and skipped, never fatal.
+    """
+    dest.mkdir(parents=True, exist_ok=True)
+    good: list[Path] = []
+    skipped: list[dict[str, str]] = []
+    report = ctx.span("download", lo, hi)
+    for i, key in enumerate(keys):
+        name = PurePosixPath(key).name
+        path = dest / name
+        # A photo an earlier attempt downloaded is reused (written whole via rename).
+        data = path.read_bytes() if path.exists() else store.get_bytes(key)
+        problem = check_photo(data)
+        if problem:
+            skipped.append({"name": name, "reason": problem})
+            ctx.log(f"skipped {name}: {problem}")
+            path.unlink(missing_ok=True)
+        else:
+            if not path.exists():
+                tmp = path.with_name(path.name + ".part")
+                tmp.write_bytes(data)
+                tmp.replace(path)
+            good.append(path)
+        report((i + 1) / len(keys))
+    ctx.stage("download", hi, f"{len(good)} photos ready, {len(skipped)} skipped")
+    return good, skipped
+
+
+def _mapping():
+    try:
+        from pipeline import mapping
+    except ImportError as exc:
+        raise JobFailed(f"map building is not available in this version ({exc})") from None
+    return mapping
+
+
+def _mapbundle():
+    try:
+        from pipeline import mapbundle
+    except ImportError as exc:
+        raise JobFailed(f"map publication is not available in this version ({exc})") from None
+    return mapbundle
+
+
+def _navigation_builder():
+    """pipeline.navigation's build function, or None when this version has none."""
+    try:
+        from pipeline.navigation.build import build_navigation
+    except ImportError:
+        return None
+    return build_navigation
+
+
+def _summary_dict(summary: Any) -> dict[str, Any]:
+    if summary is None:
+        return {}
+    if hasattr(summary, "to_json"):
+        return summary.to_json()
+    if hasattr(summary, "model_dump"):
+        return summary.model_dump(mode="json")
+    import dataclasses
+
+    if dataclasses.is_dataclass(summary):
+        return json.loads(json.dumps(dataclasses.asdict(summary), default=str))
+    return dict(summary)
+
+
+def _navigation_step(bundle: Path, work: Path, ctx: JobContext, lo: float, hi: float) -> dict:
+    build_navigation = _navigation_builder()
+    if build_navigation is None:
+        ctx.log("navigation: not available in this version; the map has no route data")
+        return {"available": False}
+    done = _marker(work, "navigation")
+    if done.exists():
+        ctx.stage("navigation", hi, "navigation already built by an earlier attempt")
+        return json.loads(done.read_text())
+    ctx.stage("navigation", lo, "building floor plan and navigation mesh")
+    nav = _summary_dict(build_navigation(bundle))
+    done.write_text(json.dumps(nav, default=str))
+    ctx.stage("navigation", hi, "navigation built")
+    return nav
+
+
+def _publish(
+    store: ObjectStore, map_id: str, bundle: Path, ctx: JobContext, result: dict[str, Any]
+) -> dict[str, Any]:
+    mapbundle = _mapbundle()
+    ctx.stage("publish", 0.96, "publishing the map version")
+    version = mapbundle.publish(store, map_id, bundle)
+    result = {**result, "map_id": map_id, "version": version}
+    # Written after the version: from here on a redelivered message only repeats this answer.
+    store.put_bytes(_published_key(map_id, ctx.job_id), json.dumps(result, default=str).encode())
+    ctx.stage("publish", 0.99, f"published {map_id} version {version}")
+    return result
+
+
+def _already_published(store: ObjectStore, map_id: str, job_id: str) -> dict[str, Any] | None:
+    try:
+        return json.loads(store.get_bytes(_published_key(map_id, job_id)))
+    except NotFound:
+        return None
+
+
+def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict[str, Any]:
+    """A build (first photo set, or a rebuild) or a grow (a later set) job."""
+    store = open_store(settings)
+    attempt = ctx.records.start(ctx.job_id)
+    ctx.log(f"attempt {attempt}: {msg.mode} of map {msg.map_id} from photo set {msg.photoset_id}")
+    done = _already_published(store, msg.map_id, ctx.job_id)
+    if done is not None:
+        ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
+        ctx.records.succeed(ctx.job_id, done)
+        return done
+
+    mapping = _mapping()
+    work = settings.scratch / "jobs" / ctx.job_id
+    photos, skipped = fetch_photos(store, msg.photo_keys, work / "photos", ctx, 0.0, 0.08)
+    if not photos:
+        raise JobFailed(
+            f"no readable photo in the set ({len(skipped)} skipped as corrupt or not images)"
+        )
+    gcp = None
+    if msg.gcp_key:
+        gcp = work / "gcp.csv"
+        store.get_file(msg.gcp_key, gcp)
+
+    bundle = work / "bundle"
+    done_build = _marker(work, "build")
+    if done_build.exists():
+        summary = json.loads(done_build.read_text())
+        ctx.stage("build", 0.8, "map already built by an earlier attempt")
+    else:
+        shutil.rmtree(bundle, ignore_errors=True)
+        if msg.mode == "build":
+            summary = _build(mapping, photos, gcp, bundle, msg, ctx)
+        else:
+            summary = _grow(mapping, store, photos, gcp, bundle, work, msg, ctx)
+        done_build.write_text(json.dumps(summary, default=str))
+
+    nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
+    result = {
+        "mode": msg.mode,
+        "photoset_id": msg.photoset_id,
+        "photos_given": len(msg.photo_keys),
+        "photos_skipped": skipped,
+        "summary": summary,
+        "navigation": nav,
+    }
+    result = _publish(store, msg.map_id, bundle, ctx, result)
+    ctx.records.succeed(ctx.job_id, result)
+    shutil.rmtree(work, ignore_errors=True)
+    return result
+
+
+# Share of a build's time each stage of pipeline.mapping takes (measured on the small
+# scene, roughly): the job's progress bar moves evenly instead of jumping at the end.
+_BUILD_STAGES = {
+    "features": 0.25,
+    "retrieval": 0.03,
+    "matching": 0.35,
+    "mapping": 0.25,
+    "merging": 0.05,
+    "georeferencing": 0.02,
+    "bundle": 0.05,
+}
+
+
+class StageProgress:
+    """pipeline.mapping's `progress(stage, done, total)` mapped onto [lo, hi] of the job."""
+
+    def __init__(self, ctx: JobContext, job_stage: str, lo: float, hi: float):
+        self.ctx, self.job_stage, self.lo, self.hi = ctx, job_stage, lo, hi
+        self.started: list[str] = []
+        self._last = 0.0
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if stage not in self.started:
+            self.started.append(stage)
+            line = f"{self.job_stage}: {stage}" + (f" ({total} items)" if total else "")
+        else:
+            line = None
+        before = sum(_BUILD_STAGES.get(s, 0.02) for s in self.started[:-1])
+        share = _BUILD_STAGES.get(stage, 0.02)
+        frac = before + share * (done / total if total else 0.0)
+        frac = min(1.0, frac / sum(_BUILD_STAGES.values()))
+        now = time.monotonic()
+        if line or now - self._last > 0.5 or (total and done == total):
+            self._last = now
+            if total and done == total and line is None:
+                line = f"{self.job_stage}: {stage} {done}/{total}"
+            self.ctx.stage(f"{self.job_stage}:{stage}", self.lo + (self.hi - self.lo) * frac, line)
+
+
+def _build(mapping, photos, gcp, bundle, msg, ctx) -> dict[str, Any]:
+    ctx.stage("build", 0.08, f"building map from {len(photos)} photos")
+    try:
+        summary = mapping.build_map(
+            photos, bundle, gcp=gcp, progress=StageProgress(ctx, "build", 0.08, 0.8)
+        )
+    except ValueError as exc:  # BuildError, GCPError: the photos cannot make a map
+        raise JobFailed(f"build failed: {exc}") from exc
+    out = _summary_dict(summary)
+    for f in out.get("failures", []):
+        ctx.log(f"build skipped {f.get('name')}: {f.get('reason')}")
+    for w in out.get("warnings", []):
+        ctx.log(f"build warning: {w}")
+    ctx.log(
+        f"build: {out.get('photos_registered')}/{out.get('photos_given')} photos registered, "
+        f"{out.get('points')} points, {out.get('fragments')} fragment(s), "
+        f"metric={out.get('metric')}"
+    )
+    return out
+
+
+def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx) -> dict[str, Any]:
+    mapbundle = _mapbundle()
+    base_version = mapbundle.current(store, msg.map_id)
+    if base_version is None:
+        raise JobFailed(f"map {msg.map_id!r} has no published version to grow")
+    base = work / f"base-{base_version}"
+    if not _marker(work, f"fetch-{base_version}").exists():
+        shutil.rmtree(base, ignore_errors=True)
+        mapbundle.fetch(store, msg.map_id, base_version, base)
+        _marker(work, f"fetch-{base_version}").touch()
+    ctx.stage("grow", 0.1, f"growing version {base_version} with {len(photos)} photos")
+    try:
+        summary = mapping.grow_map(
+            base, photos, bundle, gcp=gcp, progress=StageProgress(ctx, "grow", 0.1, 0.8)
+        )
+    except ValueError as exc:  # GrowError, GCPError
+        raise JobFailed(f"grow failed: {exc}") from exc
+    return {"grown_from": base_version, **_summary_dict(summary)}
+
+
+def run_navigation(
+    msg: NavigationJobMessage, ctx: JobContext, settings: Settings
+) -> dict[str, Any]:
+    """Rebuild the navigation artefacts of a version and publish the result as a new one."""
+    store = open_store(settings)
+    attempt = ctx.records.start(ctx.job_id)
+    ctx.log(f"attempt {attempt}: navigation of map {msg.map_id}")
+    done = _already_published(store, msg.map_id, ctx.job_id)
+    if done is not None:
+        ctx.records.succeed(ctx.job_id, done)
+        return done
+    if _navigation_builder() is None:
+        raise JobFailed("navigation is not available in this version")
+    mapbundle = _mapbundle()
+    version = msg.version or mapbundle.current(store, msg.map_id)
+    if version is None:
+        raise JobFailed(f"map {msg.map_id!r} has no published version")
+    work = settings.scratch / "jobs" / ctx.job_id
+    bundle = work / "bundle"
+    if not _marker(work, "fetch").exists():
+        shutil.rmtree(bundle, ignore_errors=True)
+        ctx.stage("fetch", 0.05, f"fetching version {version}")
+        mapbundle.fetch(store, msg.map_id, version, bundle)
+        _marker(work, "fetch").touch()
+    nav = _navigation_step(bundle, work, ctx, 0.1, 0.9)
+    result = _publish(store, msg.map_id, bundle, ctx, {"from_version": version, "navigation": nav})
+    ctx.records.succeed(ctx.job_id, result)
+    shutil.rmtree(work, ignore_errors=True)
+    return result
