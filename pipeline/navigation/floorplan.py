@@ -26,7 +26,7 @@ import shapely
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
-from shapely.geometry import MultiPolygon, Polygon, mapping, shape
+from shapely.geometry import MultiPolygon, Polygon, mapping
 
 GEOJSON_SCHEMA = "indoornav-floorplan/1"
 
@@ -53,6 +53,11 @@ class FloorplanParams:
     # Statistical outlier removal (open3d): neighbours and standard-deviation ratio.
     outlier_neighbors: int = 16
     outlier_std_ratio: float = 2.5
+    # Sparse points between obstacles (mismatched features, floating noise) would chain
+    # obstacles together through the 0.5 m gap: a point needs this many others within
+    # `density_radius_m` in plan to count.
+    density_radius_m: float = 0.15
+    min_neighbors: int = 4
     # Plan grid for clustering (m): points are binned first so that a dense cloud does not
     # produce millions of neighbour pairs.
     grid_m: float = 0.05
@@ -124,28 +129,6 @@ class Floorplan:
             "properties": {"schema": GEOJSON_SCHEMA, "params": asdict(self.params), **self.stats},
             "features": feats,
         }
-
-
-def load_floorplan_geojson(
-    data: dict | str | Path,
-) -> tuple[Polygon, list[tuple[Polygon, float]], Polygon | MultiPolygon]:
-    """(boundary, [(obstacle, height_m)], walkable) from a floor-plan GeoJSON (ours or the
-    scene generator's ground truth: both use `properties.kind`)."""
-    if not isinstance(data, dict):
-        data = json.loads(Path(data).read_text())
-    boundary, walkable, obstacles = None, None, []
-    for f in data["features"]:
-        kind = f["properties"].get("kind")
-        geom = shape(f["geometry"])
-        if kind == "boundary":
-            boundary = geom
-        elif kind == "walkable":
-            walkable = geom
-        elif kind == "obstacle":
-            obstacles.append((geom, float(f["properties"].get("height_m", 0.0))))
-    if boundary is None or walkable is None:
-        raise FloorplanError("floor plan GeoJSON needs a boundary and a walkable feature")
-    return boundary, obstacles, walkable
 
 
 def _remove_outliers(points: np.ndarray, p: FloorplanParams) -> np.ndarray:
@@ -262,6 +245,12 @@ def build_floorplan(
     wall_depth = float(np.median(dist_to_ring[~interior])) if (~interior).any() else 0.0
     room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
     stats["wall_inset_m"] = round(wall_depth, 3)
+
+    dense = (
+        cKDTree(cxz).query_ball_point(cxz, p.density_radius_m, return_length=True) > p.min_neighbors
+    )
+    stats["sparse_removed"] = int((~dense).sum())
+    cxz, cy = cxz[dense], cy[dense]
 
     obstacles: list[Obstacle] = []
     if len(cxz) >= p.min_points:

@@ -24,6 +24,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from shapely.geometry import MultiPolygon, Polygon, shape
+
+# The navigation artefacts inside a map bundle (paths relative to the bundle root).
+NAV_DIR = "nav"
+FLOORPLAN = "nav/floorplan.geojson"
+OBSTACLES_OBJ = "nav/obstacles.obj"
+NAVMESH = "nav/navmesh.npz"
+VIEWS = "nav/views.npz"
+POIS = "nav/pois.json"
+NAV_REPORT = "nav/report.json"
 
 NAVMESH_FORMAT = "indoornav-navmesh"
 NAVMESH_VERSION = 1
@@ -111,6 +121,28 @@ class NavMesh:
             vg_pred=z["vg_pred"].astype(np.int64),
             meta=json.loads(str(z["meta"])),
         )
+
+
+def load_floorplan_geojson(
+    data: dict | str | Path,
+) -> tuple[Polygon, list[tuple[Polygon, float]], Polygon | MultiPolygon]:
+    """(boundary, [(obstacle, height_m)], walkable) from a floor-plan GeoJSON (ours or the
+    scene generator's ground truth: both use `properties.kind`)."""
+    if not isinstance(data, dict):
+        data = json.loads(Path(data).read_text())
+    boundary, walkable, obstacles = None, None, []
+    for f in data["features"]:
+        kind = f["properties"].get("kind")
+        geom = shape(f["geometry"])
+        if kind == "boundary":
+            boundary = geom
+        elif kind == "walkable":
+            walkable = geom
+        elif kind == "obstacle":
+            obstacles.append((geom, float(f["properties"].get("height_m", 0.0))))
+    if boundary is None or walkable is None:
+        raise NavMeshFormatError("floor plan GeoJSON needs a boundary and a walkable feature")
+    return boundary, obstacles, walkable
 
 
 def save_navmesh(mesh: NavMesh, path: str | Path) -> Path:

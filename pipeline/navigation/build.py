@@ -1,0 +1,147 @@
+"""Navigation build step (build side): map bundle -> `nav/` artefacts in that bundle.
+
+    report = build_navigation(bundle_dir)                # from bundle/model (pycolmap)
+    report = build_navigation(bundle_dir, points=P, camera_centers=C, views=V)  # any cloud
+
+Writes, in `bundle_dir/nav/`:
+    floorplan.geojson   boundary, obstacles (height_m), walkable, in plan coordinates [x, z]
+    obstacles.obj       obstacle outlines extruded to their heights
+    navmesh.npz         the navigation mesh and visibility graph (versioned, see meshfile)
+    views.npz           photo poses, intrinsics and observed points for instruction photos
+    pois.json           named destinations
+    report.json         parameters, counts, timings
+The step is idempotent: with `force=False` an existing, readable navmesh is kept.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.navigation.floorplan import (
+    FloorplanError,
+    FloorplanParams,
+    build_floorplan,
+    obstacles_obj,
+    write_geojson,
+)
+from pipeline.navigation.meshfile import (
+    FLOORPLAN,
+    NAV_DIR,
+    NAV_REPORT,
+    NAVMESH,
+    OBSTACLES_OBJ,
+    POIS,
+    VIEWS,
+    NavMeshFormatError,
+    load_navmesh,
+    save_navmesh,
+)
+from pipeline.navigation.navmesh import NavMeshParams, build_navmesh
+from pipeline.navigation.pois import save_pois
+from pipeline.navigation.views import Views, views_from_reconstruction
+
+
+@dataclass(frozen=True)
+class NavigationParams:
+    floorplan: FloorplanParams = field(default_factory=FloorplanParams)
+    navmesh: NavMeshParams = field(default_factory=NavMeshParams)
+    # Points seen by fewer photos are too often wrong to shape obstacles.
+    min_track_length: int = 3
+    max_reprojection_error_px: float = 4.0
+
+
+def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.ndarray]:
+    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction."""
+    pts = [
+        pt.xyz
+        for pt in rec.points3D.values()
+        if pt.track.length() >= p.min_track_length and pt.error <= p.max_reprojection_error_px
+    ]
+    cams = [im.projection_center() for im in rec.images.values() if im.has_pose]
+    return np.array(pts).reshape(-1, 3), np.array(cams).reshape(-1, 3)
+
+
+def build_navigation(
+    bundle_dir: str | Path,
+    *,
+    points: np.ndarray | None = None,
+    camera_centers: np.ndarray | None = None,
+    views: Views | None = None,
+    pois: list[dict] | None = None,
+    params: NavigationParams | None = None,
+    force: bool = True,
+) -> dict:
+    """Build the floor plan, mesh, views and POIs of a bundle; returns the report."""
+    p = params or NavigationParams()
+    root = Path(bundle_dir)
+    if not force and (root / NAVMESH).is_file():
+        try:
+            load_navmesh(root / NAVMESH)
+            return json.loads((root / NAV_REPORT).read_text())
+        except (NavMeshFormatError, FileNotFoundError, json.JSONDecodeError):
+            pass  # stale or broken: rebuild
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if points is None:
+        import pycolmap
+
+        model = root / "model"
+        if not model.is_dir():
+            raise FloorplanError(f"{root} has no model/ and no cloud was given")
+        rec = pycolmap.Reconstruction(str(model))
+        points, cams = cloud_from_reconstruction(rec, p)
+        if camera_centers is None:
+            camera_centers = cams
+        if views is None:
+            views = views_from_reconstruction(rec)
+        timings["load_model"] = time.perf_counter() - t0
+    if camera_centers is None:
+        raise FloorplanError("camera positions are needed with a given cloud")
+
+    t = time.perf_counter()
+    fp = build_floorplan(points, camera_centers, p.floorplan)
+    timings["floorplan"] = time.perf_counter() - t
+    write_geojson(fp, root / FLOORPLAN)
+    (root / OBSTACLES_OBJ).write_text(
+        obstacles_obj([(o.polygon, o.height_m) for o in fp.obstacles])
+    )
+
+    t = time.perf_counter()
+    mesh = build_navmesh(fp.walkable, p.navmesh, meta={"source_points": int(len(points))})
+    timings["navmesh"] = time.perf_counter() - t
+    save_navmesh(mesh, root / NAVMESH)
+    if views is not None:
+        views.save(root / VIEWS)
+    save_pois(pois or [], root / POIS)
+    timings["total"] = time.perf_counter() - t0
+    report = {
+        "schema": "indoornav-nav-report/1",
+        "params": asdict(p),
+        "floorplan": fp.stats,
+        "navmesh": mesh.meta,
+        "views": 0 if views is None else len(views.names),
+        "pois": len(pois or []),
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+    }
+    (root / NAV_REPORT).write_text(json.dumps(report, indent=2))
+    _add_to_manifest(root)
+    return report
+
+
+def _add_to_manifest(root: Path) -> None:
+    """List the nav files in the bundle manifest, when the bundle has one."""
+    path = root / "manifest.json"
+    if not path.is_file():
+        return
+    manifest = json.loads(path.read_text())
+    files = set(manifest.get("files", []))
+    files.update(q.relative_to(root).as_posix() for q in (root / NAV_DIR).rglob("*") if q.is_file())
+    manifest["files"] = sorted(files)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(manifest, indent=2))
+    tmp.replace(path)

@@ -1,0 +1,109 @@
+"""Minimap: a top view (seen from +Y, x to the right, z downwards, as a person looking down
+at the floor sees it) with the floor plan, the obstacles, the route, the start with the
+user's heading and the destination, as PNG."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+FREE = (246, 246, 240)
+OUTSIDE = (205, 205, 210)
+OBSTACLE = (120, 110, 100)
+ROUTE = (20, 110, 230)
+START = (30, 170, 60)
+GOAL = (220, 40, 40)
+
+
+def _rings(geom):
+    for g in getattr(geom, "geoms", [geom]):
+        if g.is_empty:
+            continue
+        yield np.asarray(g.exterior.coords), [np.asarray(r.coords) for r in g.interiors]
+
+
+def render_minimap(
+    boundary,
+    walkable,
+    obstacles: list,
+    plan_path: np.ndarray | None = None,
+    start_heading_deg: float | None = None,
+    turning_points: np.ndarray | None = None,
+    px_per_m: float = 32.0,
+    margin_m: float = 0.6,
+    max_px: int = 1600,
+) -> bytes:
+    minx, minz, maxx, maxz = boundary.bounds
+    scale = min(px_per_m, max_px / max(maxx - minx + 2 * margin_m, maxz - minz + 2 * margin_m))
+    W = int(math.ceil((maxx - minx + 2 * margin_m) * scale))
+    H = int(math.ceil((maxz - minz + 2 * margin_m) * scale))
+
+    def px(xz) -> list[tuple[float, float]]:
+        xz = np.asarray(xz, float).reshape(-1, 2)
+        return [((x - minx + margin_m) * scale, (z - minz + margin_m) * scale) for x, z in xz]
+
+    img = Image.new("RGB", (W, H), OUTSIDE)
+    d = ImageDraw.Draw(img)
+    for ext, holes in _rings(walkable):
+        d.polygon(px(ext), fill=FREE)
+        for h in holes:
+            d.polygon(px(h), fill=OUTSIDE)
+    for ob in obstacles:
+        for ext, _ in _rings(ob):
+            d.polygon(px(ext), fill=OBSTACLE)
+    for ext, _ in _rings(boundary):
+        d.line(px(ext), fill=(40, 40, 40), width=3)
+    r = max(5, int(scale * 0.25))
+    if plan_path is not None and len(plan_path) >= 2:
+        pts = px(plan_path)
+        d.line(pts, fill=ROUTE, width=max(3, int(scale / 8)), joint="curve")
+        # Chevrons along the route show the direction of travel.
+        P = np.array(pts)
+        seg = np.linalg.norm(np.diff(P, axis=0), axis=1)
+        along = np.concatenate([[0], np.cumsum(seg)])
+        for s in np.arange(2.0 * scale, along[-1] - scale, 2.0 * scale):
+            k = min(max(int(np.searchsorted(along, s)), 1), len(P) - 1)
+            a, b = P[k - 1], P[k]
+            u = (b - a) / (np.linalg.norm(b - a) + 1e-9)
+            c = a + u * (s - along[k - 1])
+            n = np.array([-u[1], u[0]])
+            tri = [
+                tuple(c + u * r * 0.9),
+                tuple(c - u * r * 0.5 + n * r * 0.7),
+                tuple(c - u * r * 0.5 - n * r * 0.7),
+            ]
+            d.polygon(tri, fill=(255, 255, 255), outline=ROUTE)
+        if turning_points is not None:
+            for k, q in enumerate(px(turning_points)):
+                d.ellipse(
+                    [q[0] - r * 0.6, q[1] - r * 0.6, q[0] + r * 0.6, q[1] + r * 0.6],
+                    fill=(255, 255, 255),
+                    outline=ROUTE,
+                    width=2,
+                )
+                d.text((q[0] + r * 0.7, q[1] - r), str(k + 1), fill=(0, 0, 0))
+        s0, g0 = pts[0], pts[-1]
+        d.ellipse([s0[0] - r, s0[1] - r, s0[0] + r, s0[1] + r], fill=START, outline=(0, 0, 0))
+        if start_heading_deg is not None:
+            h = math.radians(start_heading_deg)
+            u = np.array([math.cos(h), math.sin(h)])  # (dx, dz): z is down in the image too
+            tip = np.array(s0) + u * r * 3.0
+            n = np.array([-u[1], u[0]])
+            base = tip - u * r * 1.2
+            d.line([s0, tuple(base)], fill=START, width=max(3, r // 2))
+            d.polygon(
+                [tuple(tip), tuple(base + n * r * 0.8), tuple(base - n * r * 0.8)], fill=START
+            )
+        # The destination: a pin.
+        d.ellipse(
+            [g0[0] - r, g0[1] - 2.6 * r, g0[0] + r, g0[1] - 0.6 * r], fill=GOAL, outline=(0, 0, 0)
+        )
+        d.polygon(
+            [(g0[0] - r * 0.7, g0[1] - 1.2 * r), (g0[0] + r * 0.7, g0[1] - 1.2 * r), g0], fill=GOAL
+        )
+    buf = io.BytesIO()
+    img.save(buf, format="PNG")
+    return buf.getvalue()
