@@ -14,6 +14,9 @@ import sys
 # Order is the order shown in --help.
 COMMANDS = [
     "scene",
+    "build",
+    "grow",
+    "export",
     "demo",
     "localize",
     "serve",

@@ -1,0 +1,192 @@
+"""SIFT features through pycolmap, extracted as Ray tasks over chunks of photos.
+
+A photo is decoded once, converted to grey, shrunk so its long side is at most
+`max_long_side`, and described by at most `max_num_features` SIFT features. Keypoints are
+scaled back to the original pixel grid, so the database, the model and every consumer
+(localisation) see coordinates of the photo as uploaded. A photo that cannot be decoded is
+returned as a `PhotoFailure` with the reason: it is reported and skipped, never fatal.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline import parallel
+
+
+@dataclass(frozen=True)
+class FeatureOptions:
+    # Defaults chosen by measurement on the rendered scene (bench/bench_mapping.py,
+    # docs/map_bundle.md): matching time grows with the square of the feature count, and
+    # beyond these values the registered ratio did not improve.
+    max_long_side: int = 1024
+    max_num_features: int = 2048
+    # SIFT's default peak threshold drops weak features in low-texture rooms; a lower one
+    # keeps enough features on plain walls.
+    peak_threshold: float = 0.004
+
+
+@dataclass(frozen=True)
+class ExifCamera:
+    """What the photo says about its camera; photos agreeing on all of it share a camera."""
+
+    width: int
+    height: int
+    make: str = ""
+    model: str = ""
+    focal_length_mm: float | None = None
+    focal_length_35mm: float | None = None
+
+    @property
+    def group_key(self) -> tuple:
+        return (self.width, self.height, self.make, self.model, self.focal_length_35mm)
+
+
+@dataclass
+class ImageFeatures:
+    name: str
+    path: str
+    camera: ExifCamera
+    keypoints: np.ndarray  # (N, 4) float32: x, y, scale, orientation in original pixels
+    descriptors: np.ndarray  # (N, 128) uint8, RootSIFT scaled like COLMAP's
+    extract_size: tuple[int, int] = (0, 0)  # (w, h) the photo was described at
+
+
+@dataclass(frozen=True)
+class PhotoFailure:
+    name: str
+    reason: str  # "corrupt: ...", "unreadable: ...", "too few features: ...", "unregistered"
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "reason": self.reason}
+
+
+@dataclass
+class ExtractionResult:
+    features: list[ImageFeatures] = field(default_factory=list)
+    failures: list[PhotoFailure] = field(default_factory=list)
+
+
+MIN_FEATURES = 50  # fewer than this cannot register; reported instead of silently kept
+
+
+def _exif(img) -> tuple[str, str, float | None, float | None]:
+    try:
+        exif = img.getexif()
+        sub = exif.get_ifd(0x8769)  # Exif IFD: focal lengths live there
+    except Exception:  # malformed EXIF must not make a good photo fail
+        return "", "", None, None
+
+    def num(v):
+        try:
+            f = float(v)
+            return f if f > 0 else None
+        except (TypeError, ValueError, ZeroDivisionError):
+            return None
+
+    make = str(exif.get(0x010F, "") or "").strip("\x00 ")
+    model = str(exif.get(0x0110, "") or "").strip("\x00 ")
+    return make, model, num(sub.get(0x920A)), num(sub.get(0xA405))
+
+
+def load_gray(path: str, max_long_side: int) -> tuple[np.ndarray, ExifCamera]:
+    """Decode a photo; raises OSError/ValueError with the decoder's reason if it cannot."""
+    from PIL import Image
+
+    with Image.open(path) as img:
+        img.load()  # decode now: a truncated file fails here, not later in a C++ reader
+        make, model, f_mm, f35 = _exif(img)
+        w, h = img.size
+        gray = img.convert("L")
+    long_side = max(w, h)
+    if long_side > max_long_side:
+        s = max_long_side / long_side
+        gray = gray.resize(
+            (max(1, round(w * s)), max(1, round(h * s))), Image.Resampling.BOX
+        )  # BOX = area averaging: no aliasing, like cv2.INTER_AREA
+    arr = np.ascontiguousarray(np.asarray(gray, dtype=np.uint8))
+    return arr, ExifCamera(w, h, make, model, f_mm, f35)
+
+
+def _extractor(options: FeatureOptions):
+    import pycolmap
+
+    o = pycolmap.FeatureExtractionOptions()
+    o.num_threads = 1  # one Ray task per core; parallelism comes from the tasks
+    o.max_image_size = -1  # we resize ourselves, keeping EXIF and the original size
+    o.sift.max_num_features = options.max_num_features
+    o.sift.peak_threshold = options.peak_threshold
+    return pycolmap.FeatureExtractor.create(o, pycolmap.Device.cpu)
+
+
+def extract_chunk(
+    items: list[tuple[str, str]], options: FeatureOptions
+) -> list[ImageFeatures | PhotoFailure]:
+    """Ray task body: features of (name, path) photos."""
+    import pycolmap
+
+    extractor = _extractor(options)
+    out: list[ImageFeatures | PhotoFailure] = []
+    for name, path in items:
+        try:
+            gray, cam = load_gray(path, options.max_long_side)
+        except FileNotFoundError as exc:
+            out.append(PhotoFailure(name, f"unreadable: {exc.strerror or exc}"))
+            continue
+        except Exception as exc:  # PIL raises many types for a damaged file
+            out.append(PhotoFailure(name, f"corrupt: {type(exc).__name__}: {exc}"))
+            continue
+        kps, descs = extractor.extract_from_uint8_array(gray)
+        kp = np.asarray(pycolmap.keypoints_to_matrix(kps), dtype=np.float32).copy()
+        desc = np.ascontiguousarray(np.asarray(descs.data, dtype=np.uint8))
+        if len(kp) > options.max_num_features:
+            # SIFT gives a keypoint up to two orientations, so the count can pass the
+            # budget; keep the largest scales, which repeat best between views.
+            keep = np.sort(np.argsort(-kp[:, 2])[: options.max_num_features])
+            kp, desc = kp[keep], desc[keep]
+        if len(kp) < MIN_FEATURES:
+            out.append(PhotoFailure(name, f"too few features: {len(kp)} < {MIN_FEATURES}"))
+            continue
+        h_s, w_s = gray.shape
+        sx, sy = cam.width / w_s, cam.height / h_s
+        # COLMAP keypoints live on a corner-origin grid (pixel centre at +0.5), so a pure
+        # scale maps the shrunk photo's coordinates onto the original's.
+        kp[:, 0] *= sx
+        kp[:, 1] *= sy
+        if kp.shape[1] >= 3:
+            kp[:, 2] *= 0.5 * (sx + sy)
+        out.append(ImageFeatures(name, path, cam, kp, desc, (w_s, h_s)))
+    return out
+
+
+def extract_features(
+    photos: Sequence[tuple[str, str]],
+    options: FeatureOptions,
+    progress: Callable[[int], None] | None = None,
+) -> ExtractionResult:
+    """Features of every (name, path) photo, in the given order, as Ray tasks."""
+    items = list(photos)
+    n_chunks = parallel.num_chunks_for(len(items), min_chunk=4)
+    chunks = parallel.chunked(items, n_chunks)
+    results = parallel.map_chunks(
+        extract_chunk, chunks, shared={"options": options}, progress=progress
+    )
+    res = ExtractionResult()
+    for r in results:
+        (res.failures if isinstance(r, PhotoFailure) else res.features).append(r)
+    return res
+
+
+def list_photos(photo_dir: str | os.PathLike) -> list[tuple[str, str]]:
+    """(name, path) of the photos in a directory, capture order = file-name order.
+    Hidden files and non-files are skipped; every other file is tried (a photo with an
+    odd extension is still a photo, and a non-photo is reported as corrupt)."""
+    d = os.fspath(photo_dir)
+    names = sorted(
+        n for n in os.listdir(d) if not n.startswith(".") and os.path.isfile(os.path.join(d, n))
+    )
+    return [(n, os.path.join(d, n)) for n in names]

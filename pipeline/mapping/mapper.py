@@ -1,0 +1,82 @@
+"""Reconstruction from the database: COLMAP's incremental mapper (global as an option).
+
+The mapper is one process using all the driver's threads (COLMAP parallelises bundle
+adjustment itself); Ray has nothing to add inside one reconstruction.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+from pathlib import Path
+
+
+class MapperKind(StrEnum):
+    INCREMENTAL = "incremental"
+    GLOBAL = "global"
+
+
+@dataclass(frozen=True)
+class MapperOptions:
+    kind: MapperKind = MapperKind.INCREMENTAL
+    num_threads: int = -1  # all cores of the driver
+    seed: int = 0
+    # Small fragments are still worth keeping: merging can join them to the main model.
+    min_model_size: int = 3
+    # Fewer inliers than COLMAP's 30 let a photo of a weakly textured corner register; the
+    # 2-D/3-D inlier ratio still guards against wrong registrations.
+    abs_pose_min_num_inliers: int = 20
+    init_min_num_inliers: int = 60
+
+
+def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = None):
+    import pycolmap
+
+    p = pycolmap.IncrementalPipelineOptions()
+    p.num_threads = o.num_threads
+    p.random_seed = o.seed
+    p.min_model_size = o.min_model_size
+    p.mapper.abs_pose_min_num_inliers = o.abs_pose_min_num_inliers
+    p.mapper.init_min_num_inliers = o.init_min_num_inliers
+    p.extract_colors = True
+    if image_names:
+        p.image_names = list(image_names)
+    return p
+
+
+def run_mapper(
+    database_path: str | os.PathLike,
+    image_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    options: MapperOptions,
+    input_model: str | os.PathLike | None = None,
+) -> list:
+    """Reconstruct; returns the models (pycolmap.Reconstruction), largest first.
+    With `input_model` the incremental mapper continues that model, registering the
+    database's photos it does not hold yet (used by merging and growing)."""
+    import pycolmap
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if options.kind == MapperKind.GLOBAL and input_model is None:
+        g = pycolmap.GlobalPipelineOptions()
+        g.num_threads = options.num_threads
+        g.random_seed = options.seed
+        recs = pycolmap.global_mapping(os.fspath(database_path), os.fspath(image_dir), out, g)
+    else:
+        recs = pycolmap.incremental_mapping(
+            os.fspath(database_path),
+            os.fspath(image_dir),
+            out,
+            _incremental_options(options),
+            input_path=os.fspath(input_model) if input_model else "",
+        )
+    models = [r for r in recs.values() if r.num_reg_images() > 0]
+    models.sort(key=lambda r: r.num_reg_images(), reverse=True)
+    return models
+
+
+def registered_names(rec) -> set[str]:
+    return {rec.image(i).name for i in rec.reg_image_ids()}

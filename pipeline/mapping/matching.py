@@ -1,0 +1,156 @@
+"""Feature matching and geometric verification as Ray tasks over chunks of pairs.
+
+Matching is the bottleneck of map building on CPU (94% of the study's time). COLMAP's CPU
+matcher takes ~0.3 s for two 2k-feature photos on one core; the same mutual-nearest-
+neighbour + ratio test written as one float32 matrix product takes a few tens of
+milliseconds (BLAS), so we match in numpy with COLMAP's criteria (angle between RootSIFT
+descriptors, max distance 0.7 rad, ratio 0.8, cross check) and verify with COLMAP's own
+two-view geometry estimator. Tasks only compute; the driver writes every match and
+two-view geometry into the database once (`write_to_database`), never many writers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline import parallel
+
+Pair = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class MatchOptions:
+    max_ratio: float = 0.8
+    max_distance: float = 0.7  # radians between descriptors, as COLMAP's SIFT matcher
+    min_num_inliers: int = 15
+    ransac_max_error: float = 4.0  # px
+    seed: int = 0
+
+
+@dataclass
+class PairResult:
+    i: int
+    j: int
+    matches: np.ndarray  # (M, 2) uint32 indices into the two photos' keypoints
+    geometry: object | None  # pycolmap.TwoViewGeometry, None if too few matches
+    num_inliers: int
+
+
+def _unit(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    return d
+
+
+def mutual_ratio_matches(
+    d1: np.ndarray, d2: np.ndarray, max_ratio: float, max_distance: float
+) -> np.ndarray:
+    """Indices (M, 2) of descriptor pairs that are each other's nearest neighbour, pass the
+    ratio test on angles and are closer than `max_distance` radians. Inputs: unit rows."""
+    if len(d1) < 2 or len(d2) < 2:
+        return np.zeros((0, 2), np.uint32)
+    s = d1 @ d2.T
+    rows = np.arange(len(d1))
+    j_best = np.argmax(s, axis=1)
+    best = s[rows, j_best]
+    s[rows, j_best] = -np.inf
+    second = s.max(axis=1)
+    s[rows, j_best] = best  # restore for the column-wise argmax
+    i_best = np.argmax(s, axis=0)
+    a_best = np.arccos(np.clip(best, -1.0, 1.0))
+    a_second = np.arccos(np.clip(second, -1.0, 1.0))
+    ok = (
+        (i_best[j_best] == rows)
+        & (a_best <= max_distance)
+        & (a_best < max_ratio * np.maximum(a_second, 1e-9))
+    )
+    return np.stack([rows[ok], j_best[ok]], axis=1).astype(np.uint32)
+
+
+def match_chunk(
+    pairs: list[Pair],
+    keypoints: Sequence[np.ndarray],
+    descriptors: Sequence[np.ndarray],
+    cameras: Sequence[object],
+    options: MatchOptions,
+) -> list[PairResult]:
+    """Ray task body: match and verify a chunk of pairs. `keypoints[i]` (N, >=2) original
+    pixels, `descriptors[i]` (N, 128) uint8, `cameras[i]` the pycolmap.Camera of photo i."""
+    import pycolmap
+
+    tvg_opts = pycolmap.TwoViewGeometryOptions()
+    tvg_opts.min_num_inliers = options.min_num_inliers
+    tvg_opts.ransac.max_error = options.ransac_max_error
+    tvg_opts.ransac.random_seed = options.seed  # same input, same database
+    unit: dict[int, np.ndarray] = {}
+
+    def get(i: int) -> np.ndarray:
+        if i not in unit:
+            if len(unit) > 64:  # pairs come sorted; old photos are not needed again soon
+                unit.pop(next(iter(unit)))
+            unit[i] = _unit(descriptors[i])
+        return unit[i]
+
+    out: list[PairResult] = []
+    for i, j in pairs:
+        m = mutual_ratio_matches(get(i), get(j), options.max_ratio, options.max_distance)
+        geom = None
+        n_in = 0
+        if len(m) >= options.min_num_inliers:
+            p1 = np.asarray(keypoints[i][:, :2], np.float64)
+            p2 = np.asarray(keypoints[j][:, :2], np.float64)
+            geom = pycolmap.estimate_two_view_geometry(cameras[i], p1, cameras[j], p2, m, tvg_opts)
+            n_in = len(geom.inlier_matches)
+            if n_in < options.min_num_inliers:
+                n_in = 0
+        out.append(PairResult(i, j, m, geom, n_in))
+    return out
+
+
+def match_pairs(
+    pairs: Sequence[Pair],
+    keypoints: Sequence[np.ndarray],
+    descriptors: Sequence[np.ndarray],
+    cameras: Sequence[object],
+    options: MatchOptions,
+    progress: Callable[[int], None] | None = None,
+) -> list[PairResult]:
+    pairs = sorted(pairs)
+    n_chunks = parallel.num_chunks_for(len(pairs), min_chunk=40, per_cpu=4)
+    chunks = parallel.chunked(pairs, n_chunks)
+    # keypoints are cut to x, y: the scale and orientation are not needed for verification
+    kps = [np.ascontiguousarray(k[:, :2]) for k in keypoints]
+    return parallel.map_chunks(
+        match_chunk,
+        chunks,
+        shared={
+            "keypoints": kps,
+            "descriptors": list(descriptors),
+            "cameras": list(cameras),
+            "options": options,
+        },
+        progress=progress,
+    )
+
+
+def write_to_database(database, image_ids: Sequence[int], results: Sequence[PairResult]) -> int:
+    """Write raw matches and verified geometries, from the driver, in one transaction.
+    Returns the number of verified pairs."""
+    import pycolmap
+
+    verified = 0
+    with pycolmap.DatabaseTransaction(database):
+        for r in results:
+            a, b = image_ids[r.i], image_ids[r.j]
+            if database.exists_matches(a, b):
+                continue
+            database.write_matches(a, b, r.matches)
+            if r.geometry is not None and r.num_inliers > 0:
+                database.write_two_view_geometry(a, b, r.geometry)
+                verified += 1
+            else:
+                database.write_two_view_geometry(a, b, pycolmap.TwoViewGeometry())
+    return verified

@@ -1,0 +1,82 @@
+"""Global image descriptors for loop-closure pairs, learnt from the map's own photos.
+
+No pretrained weights can be downloaded here, so the vocabulary is a k-means codebook of
+the map's own RootSIFT descriptors, and each photo becomes a VLAD vector (residuals to the
+words, intra-normalised, signed square root, L2). Similar places give similar vectors
+whatever their order in the capture, which is what windowed pairs miss: the walk returning
+to where it started. The index is saved in the bundle (retrieval.npz) and reused by grow.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+NUM_WORDS = 64
+SAMPLE_PER_IMAGE = 300  # descriptors per photo used to learn the words
+MAX_SAMPLE = 60_000
+
+
+def _as_float(desc: np.ndarray) -> np.ndarray:
+    d = desc.astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    return d
+
+
+@dataclass
+class RetrievalIndex:
+    words: np.ndarray  # (K, 128) float32
+    names: list[str]
+    vectors: np.ndarray  # (N, K*128) float32, one unit row per photo
+
+    @classmethod
+    def learn(cls, descriptors: list[np.ndarray], seed: int = 0) -> RetrievalIndex:
+        from scipy.cluster.vq import kmeans2
+
+        rng = np.random.default_rng(seed)
+        per = max(20, min(SAMPLE_PER_IMAGE, MAX_SAMPLE // max(1, len(descriptors))))
+        sample = []
+        for d in descriptors:
+            take = rng.choice(len(d), size=min(per, len(d)), replace=False) if len(d) else []
+            sample.append(d[take])
+        data = _as_float(np.concatenate(sample))
+        k = min(NUM_WORDS, max(2, len(data) // 20))
+        words, _ = kmeans2(data, k, iter=15, minit="++", seed=seed)
+        return cls(words.astype(np.float32), [], np.zeros((0, k * 128), np.float32))
+
+    def describe(self, desc: np.ndarray) -> np.ndarray:
+        """VLAD vector of one photo's descriptors."""
+        k = len(self.words)
+        d = _as_float(desc)
+        if len(d) == 0:
+            return np.zeros(k * 128, np.float32)
+        # nearest word by dot product: both sides are unit vectors
+        assign = np.argmax(d @ self.words.T, axis=1)
+        v = np.zeros((k, 128), np.float32)
+        np.add.at(v, assign, d - self.words[assign])
+        v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-12  # intra-normalisation
+        v = v.ravel()
+        v = np.sign(v) * np.sqrt(np.abs(v))  # burstiness: repeated texture counts less
+        return v / (np.linalg.norm(v) + 1e-12)
+
+    def add(self, names: list[str], descriptors: list[np.ndarray]) -> None:
+        vecs = np.stack([self.describe(d) for d in descriptors]) if descriptors else None
+        if vecs is not None:
+            self.vectors = np.concatenate([self.vectors, vecs]) if len(self.names) else vecs
+            self.names = list(self.names) + list(names)
+
+    def scores(self, vectors: np.ndarray) -> np.ndarray:
+        """(M, N) cosine similarities of M query vectors to the indexed photos."""
+        return np.asarray(vectors, np.float32) @ self.vectors.T
+
+    def save(self, path: str | os.PathLike) -> None:
+        tmp = f"{os.fspath(path)}.tmp.npz"
+        np.savez_compressed(tmp, words=self.words, names=np.array(self.names), vectors=self.vectors)
+        os.replace(tmp, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> RetrievalIndex:
+        with np.load(path) as z:
+            return cls(z["words"], [str(n) for n in z["names"]], z["vectors"])

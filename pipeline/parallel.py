@@ -1,0 +1,134 @@
+"""The one module that owns parallel execution: Ray.
+
+Without `RAY_ADDRESS` a local Ray starts on this machine (all its cores); with it the same
+code runs on an existing cluster. Every parallel step in the pipeline goes through
+`map_chunks`: big read-only inputs are `ray.put` once and shared by every task, the work is
+cut into coarse chunks (one task per chunk, each worth scheduling), and results come back
+with a single `ray.get` at the end; progress is followed with `ray.wait`, which only waits.
+
+On a cluster every node needs this package and pycolmap installed (the same image as the
+driver); a local Ray imports the editable install directly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+# Ray workers must not each start a BLAS / OpenMP pool as wide as the machine: two workers
+# on two cores with two threads each is four threads fighting for two cores.
+_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@dataclass(frozen=True)
+class RayInfo:
+    address: str | None  # None: a local Ray started by us
+    num_cpus: int
+    started_here: bool
+
+
+def _ray():
+    import ray  # imported late: pipeline modules stay importable without starting Ray
+
+    return ray
+
+
+def init(num_cpus: int | None = None) -> RayInfo:
+    """Start (or join) Ray once per process. Idempotent."""
+    ray = _ray()
+    address = os.environ.get("RAY_ADDRESS") or None
+    started = False
+    if not ray.is_initialized():
+        os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+        kwargs: dict[str, Any] = {
+            "runtime_env": {"env_vars": dict(_WORKER_ENV)},
+            "log_to_driver": False,
+            "include_dashboard": False,
+            "configure_logging": False,
+        }
+        if address:
+            kwargs["address"] = address
+        else:
+            kwargs["num_cpus"] = num_cpus or os.cpu_count() or 1
+            # The object store defaults to 30% of RAM; the machine is shared, so keep it
+            # at what a 300-photo build needs (descriptors are ~100 MB).
+            kwargs["object_store_memory"] = 1_000_000_000
+        ray.init(**kwargs)
+        started = True
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    return RayInfo(address=address, num_cpus=cpus, started_here=started)
+
+
+def shutdown() -> None:
+    ray = _ray()
+    if ray.is_initialized():
+        ray.shutdown()
+
+
+@contextlib.contextmanager
+def session(num_cpus: int | None = None) -> Iterator[RayInfo]:
+    """Ray for the duration of a block; shut down at the end only if this block started it
+    (a test session or a long-lived worker may keep one running across builds)."""
+    info = init(num_cpus)
+    try:
+        yield info
+    finally:
+        if info.started_here:
+            shutdown()
+
+
+def chunked(items: Sequence[T], num_chunks: int) -> list[list[T]]:
+    """Split into at most `num_chunks` contiguous, nearly equal chunks."""
+    if not items:
+        return []
+    num_chunks = max(1, min(num_chunks, len(items)))
+    size = math.ceil(len(items) / num_chunks)
+    return [list(items[i : i + size]) for i in range(0, len(items), size)]
+
+
+def num_chunks_for(n_items: int, min_chunk: int, per_cpu: int = 3) -> int:
+    """A few chunks per CPU so a slow chunk does not leave a core idle, but never chunks
+    smaller than `min_chunk` (scheduling a task costs milliseconds)."""
+    ray = _ray()
+    cpus = int(ray.cluster_resources().get("CPU", 1)) if ray.is_initialized() else 1
+    return max(1, min(cpus * per_cpu, math.ceil(n_items / max(1, min_chunk))))
+
+
+def map_chunks(
+    fn: Callable[..., list[R]],
+    chunks: Sequence[Any],
+    shared: dict[str, Any] | None = None,
+    progress: Callable[[int], None] | None = None,
+    weights: Sequence[int] | None = None,
+) -> list[R]:
+    """Run `fn(chunk, **shared)` as one Ray task per chunk and concatenate the returned
+    lists in chunk order. `shared` values are put in the object store once and handed to
+    every task by reference. `progress(n)` is called with the weight of each finished chunk
+    (default: its length)."""
+    ray = _ray()
+    init()
+    refs = {k: ray.put(v) for k, v in (shared or {}).items()}
+    remote = ray.remote(num_cpus=1, max_retries=2)(fn)
+    futures = [remote.remote(chunk, **refs) for chunk in chunks]
+    if progress is not None:
+        weight_of = {
+            f.hex(): (weights[i] if weights is not None else len(chunks[i]))
+            for i, f in enumerate(futures)
+        }
+        pending = list(futures)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for f in done:
+                progress(weight_of[f.hex()])
+    results = ray.get(futures)
+    out: list[R] = []
+    for r in results:
+        out.extend(r)
+    return out
