@@ -41,6 +41,25 @@ def _write_cloud(bundle: Path, dest: Path) -> None:
     tmp.replace(dest)
 
 
+def _write_nav(name: str) -> Callable[[Path, Path], None]:
+    """A navigation export (pipeline.navigation): floorplan.geojson or navmesh.obj."""
+
+    def write(bundle: Path, dest: Path) -> None:
+        from indoornav.cli import UserError
+        from pipeline.navigation.service import Navigation, NavigationMissing
+
+        try:
+            nav = Navigation.load(bundle)
+        except NavigationMissing as exc:
+            raise UserError(str(exc)) from None
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(dest.name + ".part")
+        nav.export(name, tmp)
+        tmp.replace(dest)
+
+    return write
+
+
 EXPORTS: list[Export] = [
     Export(
         "--model",
@@ -49,6 +68,18 @@ EXPORTS: list[Export] = [
         _write_model,
     ),
     Export("--cloud", "F.ply", "the point cloud as PLY", _write_cloud),
+    Export(
+        "--floorplan",
+        "F.geojson",
+        "the floor plan: boundary, obstacles (height_m), walkable, plan coordinates [x, z]",
+        _write_nav("floorplan.geojson"),
+    ),
+    Export(
+        "--navmesh",
+        "F.obj",
+        "the navigation mesh (walkable area shrunk by the agent radius) as OBJ",
+        _write_nav("navmesh.obj"),
+    ),
 ]
 
 

@@ -87,6 +87,15 @@ def build_navigation(
             pass  # stale or broken: rebuild
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    stats_path = root / "stats.json"
+    # Heights, gaps and the agent radius are in metres: a map without scale (built without
+    # GCPs) gets no navigation rather than a wrong one.
+    if (
+        points is None
+        and stats_path.is_file()
+        and not json.loads(stats_path.read_text()).get("metric", False)
+    ):
+        return {"available": False, "reason": "the map is not metric (no GCPs)"}
     if points is None:
         import pycolmap
 
@@ -121,6 +130,7 @@ def build_navigation(
     timings["total"] = time.perf_counter() - t0
     report = {
         "schema": "indoornav-nav-report/1",
+        "available": True,
         "params": asdict(p),
         "floorplan": fp.stats,
         "navmesh": mesh.meta,
