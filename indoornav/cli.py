@@ -20,6 +20,7 @@ COMMANDS = [
     "demo",
     "localize",
     "serve",
+    "route",
 ]
 
 
