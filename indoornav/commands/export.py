@@ -45,13 +45,12 @@ def _write_nav(name: str) -> Callable[[Path, Path], None]:
     """A navigation export (pipeline.navigation): floorplan.geojson or navmesh.obj."""
 
     def write(bundle: Path, dest: Path) -> None:
-        from indoornav.cli import UserError
-        from pipeline.navigation.service import Navigation, NavigationMissing
+        from indoornav.commands.route import load_navigation
 
-        try:
-            nav = Navigation.load(bundle)
-        except NavigationMissing as exc:
-            raise UserError(str(exc)) from None
+        # A local bundle is .../maps/<id>/versions/<version>, a fetched one .../<id>/<version>.
+        up = bundle.parent
+        map_id = up.parent.name if up.name == "versions" else up.name
+        nav = load_navigation(map_id, bundle, bundle.name)
         dest.parent.mkdir(parents=True, exist_ok=True)
         tmp = dest.with_name(dest.name + ".part")
         nav.export(name, tmp)

@@ -89,17 +89,43 @@ def _photo_source(map_id: str, photos_dir: str | None):
     return read
 
 
+def load_navigation(map_id: str, bundle: Path, version: str):
+    """The version's navigation; a version published without one (built by a path that
+    skipped the navigation step) gets it built once into the scratch space, never into the
+    published bundle."""
+    from contracts.settings import get_settings
+    from indoornav.cli import UserError
+    from pipeline.navigation.service import Navigation, NavigationMissing
+
+    try:
+        return Navigation.load(bundle, version=version)
+    except NavigationMissing:
+        pass
+    cache = get_settings().scratch / "nav" / map_id / version
+    try:
+        return Navigation.load(cache, version=version)
+    except NavigationMissing:
+        pass
+    from pipeline.navigation.build import build_navigation
+    from pipeline.navigation.floorplan import FloorplanError
+
+    print(f"navigation: building the floor plan and mesh of {map_id} {version}", file=sys.stderr)
+    try:
+        report = build_navigation(cache, source=bundle)
+    except FloorplanError as exc:
+        raise UserError(f"map {map_id!r} {version}: no navigation: {exc}") from None
+    if not report.get("available", True):
+        raise UserError(f"map {map_id!r} {version}: no navigation: {report.get('reason')}")
+    return Navigation.load(cache, version=version)
+
+
 def _route(args) -> int:
     from indoornav.cli import UserError
     from indoornav.commands.localize import resolve_bundle
     from pipeline.navigation.route import RouteError
-    from pipeline.navigation.service import Navigation, NavigationMissing
 
     bundle, version = resolve_bundle(args.map_id, args.version)
-    try:
-        nav = Navigation.load(bundle, version=version)
-    except NavigationMissing as exc:
-        raise UserError(str(exc)) from None
+    nav = load_navigation(args.map_id, bundle, version)
     start, heading = _end(args.start, bundle, version, "from")
     goal, _ = _end(args.goal, bundle, version, "to")
     if args.heading is not None:

@@ -75,10 +75,15 @@ def build_navigation(
     pois: list[dict] | None = None,
     params: NavigationParams | None = None,
     force: bool = True,
+    source: str | Path | None = None,
 ) -> dict:
-    """Build the floor plan, mesh, views and POIs of a bundle; returns the report."""
+    """Build the floor plan, mesh, views and POIs of a bundle; returns the report.
+
+    `source` is the bundle to read the model from when it is not `bundle_dir` itself (a
+    published version stays untouched and its navigation goes to a cache)."""
     p = params or NavigationParams()
     root = Path(bundle_dir)
+    src = Path(source) if source is not None else root
     if not force and (root / NAVMESH).is_file():
         try:
             load_navmesh(root / NAVMESH)
@@ -87,7 +92,7 @@ def build_navigation(
             pass  # stale or broken: rebuild
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    stats_path = root / "stats.json"
+    stats_path = src / "stats.json"
     # Heights, gaps and the agent radius are in metres: a map without scale (built without
     # GCPs) gets no navigation rather than a wrong one.
     if (
@@ -99,9 +104,9 @@ def build_navigation(
     if points is None:
         import pycolmap
 
-        model = root / "model"
+        model = src / "model"
         if not model.is_dir():
-            raise FloorplanError(f"{root} has no model/ and no cloud was given")
+            raise FloorplanError(f"{src} has no model/ and no cloud was given")
         rec = pycolmap.Reconstruction(str(model))
         points, cams = cloud_from_reconstruction(rec, p)
         if camera_centers is None:
@@ -128,6 +133,7 @@ def build_navigation(
         views.save(root / VIEWS)
     save_pois(pois or [], root / POIS)
     timings["total"] = time.perf_counter() - t0
+    root.mkdir(parents=True, exist_ok=True)
     report = {
         "schema": "indoornav-nav-report/1",
         "available": True,
