@@ -203,8 +203,8 @@ def route_cases(scene: lay.Scene, n: int, rng) -> list[dict]:
         cases.append(
             {
                 "id": f"r{len(cases):02d}",
-                "from": [round(a[0], 4), 0.0, round(a[1], 4)],
-                "to": [round(b[0], 4), 0.0, round(b[1], 4)],
+                "from": [round(a[0], 5), 0.0, round(a[1], 5)],
+                "to": [round(b[0], 5), 0.0, round(b[1], 5)],
                 "agent_radius_m": AGENT_RADIUS,
                 "length_m": round(length, 5),
                 "path": [[round(x, 5), 0.0, round(z, 5)] for x, z in path],

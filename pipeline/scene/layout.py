@@ -161,7 +161,7 @@ def library(size: str) -> Scene:
         boxes.append(Box("desk", "desk", (2.6, 0, 5.6), (3.8, 1.0, 7.6), {"nx": "cabinet", "px": "cabinet"}, default="wood", obstacle=True))
         return Scene(
             "library-full", W, D, H, tuple(boxes), _lamps(W, D, H, 4.0),
-            blank_spans=(("wall_east", 2.0, 3.6), ("wall_south", 3.0, 4.6)),
+            blank_spans=(("wall_east", 5.8, 7.2), ("wall_south", 3.2, 4.6)),
             movable=("chair_1a", -0.6, -0.35),
         )
     if size == "small":
@@ -178,7 +178,7 @@ def library(size: str) -> Scene:
         boxes.append(Box("desk", "desk", (2.2, 0, 3.4), (3.0, 1.0, 4.8), {"nx": "cabinet", "px": "cabinet"}, default="wood", obstacle=True))
         return Scene(
             "library-small", W, D, H, tuple(boxes), _lamps(W, D, H, 3.5),
-            blank_spans=(("wall_east", 5.0, 6.6), ("wall_south", 2.5, 4.1)),
+            blank_spans=(("wall_east", 3.4, 4.8), ("wall_south", 4.4, 5.8)),
             movable=("chair_1a", -0.5, -0.3),
         )
     raise ValueError(f"unknown scene size {size!r} (small or full)")

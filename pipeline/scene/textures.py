@@ -181,13 +181,13 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
         pw, ph = rng.uniform(0.5, 1.0), rng.uniform(0.6, 1.1)
         if x + pw > w_m - 0.2:
             break
-        if any(a - 0.2 < x + pw and x < b + 0.2 for a, b in blank_spans):
-            x += 0.3
+        if any(a - 0.1 < x + pw and x < b + 0.1 for a, b in blank_spans):
+            x += 0.2
             continue
         art = poster(rng, pw, ph, ppm) if rng.random() < 0.75 else sign(rng, pw, 0.25, ppm)
         top = rng.uniform(0.6, 1.4) if art.shape[0] > 0.3 * ppm else rng.uniform(0.5, 1.0)
         paste(img, art, int(x * ppm), int(top * ppm))
-        x += pw + rng.uniform(0.25, 1.2)
+        x += pw + rng.uniform(0.15, 0.7)
     img[h - rail : h - rail + max(2, int(0.03 * ppm))] = (
         np.array(color) * 0.75
     ).astype(np.uint8)

@@ -69,11 +69,10 @@ class Walker:
             length = float(np.linalg.norm(d))
             walk_heading = math.degrees(math.atan2(d[1], d[0]))
             self.turn_to(a[0], a[1], angle_wrap(walk_heading + offset), segment)
-            s = 0.0
-            while True:
-                s += self.rng.uniform(0.6, 1.0)
-                if s > length - 0.3:
-                    break
+            # Steps of 0.6-1.0 m: split the leg evenly, jitter each stop a little.
+            n = max(1, round(length / 0.8))
+            for k in range(1, n):
+                s = (k + self.rng.uniform(-0.12, 0.12)) * length / n
                 p = a + d * (s / length)
                 self.shoot(p[0], p[1], angle_wrap(walk_heading + offset), segment)
         self.turn_to(pts[-1][0], pts[-1][1], self.heading, segment)
@@ -95,12 +94,13 @@ def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot
     m = 1.5
     loop = _rect(m, m, W - m, D - m)
     w.walk(loop, -45.0, "loop_ccw", closed=True)
-    w.walk(loop[::-1], -45.0, "loop_cw", closed=True)
+    w.walk([loop[0], *loop[:0:-1]], -45.0, "loop_cw", closed=True)  # back the other way
     # The aisles between and beside the bookcases, up one side and back down the other.
     shelf_x = sorted(b.min[0] for b in scene.boxes if b.label.startswith("shelf_"))
     aisles = [x + 0.5 + 0.85 for x in shelf_x[:-1]]
     z_south, z_north = 2.4, 10.6
     za, zb = z_south, z_north
+    w.walk([(m, m), (aisles[0], za)], 0.0, "transit")
     for k, x in enumerate(aisles):
         w.walk([(x, za), (x, zb)], 50.0, "aisle")
         w.walk([(x, zb), (x, za)], 50.0, "aisle")
