@@ -41,6 +41,8 @@ class FloorplanParams:
     # few centimetres of y = 0 after geo-referencing; furniture legs start at the floor but
     # have enough points above 8 cm.
     floor_height_m: float = 0.08
+    # The floor layer is searched within this distance of y = 0 (m).
+    floor_search_m: float = 0.3
     # Below and around each camera centre (plan radius, m) everything lower than
     # `camera_floor_height_m` is floor: the photographer stood there, so it is free space.
     camera_clear_radius_m: float = 0.45
@@ -163,6 +165,22 @@ def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> f
     return float(edges[k])
 
 
+def _estimate_floor(y: np.ndarray, p: FloorplanParams) -> float:
+    """Height of the densest 2 cm layer within +-`floor_search_m` of y = 0, or 0 when the
+    cloud has no clear floor layer there (then y = 0 is the best we know)."""
+    near = y[np.abs(y) < p.floor_search_m]
+    if len(near) < max(50, 0.01 * len(y)):
+        return 0.0
+    hist, edges = np.histogram(
+        near, bins=np.arange(-p.floor_search_m, p.floor_search_m + 1e-9, 0.02)
+    )
+    k = int(np.argmax(hist))
+    if hist[k] < 3 * np.median(hist):
+        return 0.0
+    sel = near[(near >= edges[k] - 0.02) & (near < edges[k + 1] + 0.02)]
+    return float(np.median(sel))
+
+
 def _as_polygon(geom) -> Polygon | MultiPolygon:
     """Keep only the areal parts of a shapely result."""
     geom = shapely.make_valid(geom)
@@ -205,7 +223,12 @@ def build_floorplan(
     keep = _remove_outliers(points, p)
     stats["outliers_removed"] = int((~keep).sum())
     points = points[keep]
-    y = points[:, 1]
+    # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
+    # y = 0, but a few centimetres off would turn the whole floor into obstacles.
+    floor_y = _estimate_floor(points[:, 1], p)
+    stats["floor_y_m"] = round(floor_y, 3)
+    y = points[:, 1] - floor_y
+    cams = cams - [0.0, floor_y, 0.0]
     xz = points[:, [0, 2]]
     cam_xz = cams[:, [0, 2]]
 
