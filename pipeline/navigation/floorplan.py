@@ -244,12 +244,13 @@ def build_floorplan(
     stats["floor_removed"] = int((floor | near_cam).sum())
     stats["ceiling_removed"] = int((~not_ceiling).sum())
 
-    # Room outline: every non-floor, non-ceiling point and the cameras. Walls are dense at
-    # the outside of that set, so a tight concave hull follows them.
-    structure = xz[not_ceiling & ~floor]
-    if len(structure) < 100:
+    # Room outline: every point (floor and ceiling too: they reach the walls where a plain
+    # wall has no features) and the cameras. Walls bound that set, so a tight concave hull
+    # follows them. Cells with a single point are dropped: stray points outside the room.
+    if (not_ceiling & ~floor).sum() < 100:
         raise FloorplanError("almost every point is floor or ceiling: no walls or furniture")
-    room_cells, _, _ = _grid_cells(np.vstack([structure, cam_xz]), p.grid_m)
+    cells, _, counts = _grid_cells(xz, 2 * p.grid_m)
+    room_cells = np.vstack([cells[counts >= 2], cam_xz])
     room = shapely.concave_hull(shapely.multipoints(room_cells), ratio=p.room_hull_ratio)
     room = _largest(_as_polygon(room)).simplify(p.simplify_m)
     if room.is_empty or room.area < 1.0:

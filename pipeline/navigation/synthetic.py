@@ -43,6 +43,13 @@ def sample_boxes(
             for side, val in ((0, lo[axis]), (1, hi[axis])):
                 if axis == 1 and side == 0 and lo[1] <= 0.01:
                     continue  # bottom face on the floor: never seen
+                kind = b.get("kind")
+                if kind == "wall" and axis == 1:
+                    continue  # a wall's top and bottom are inside the ceiling and floor
+                if (kind == "floor" and (axis != 1 or side == 0)) or (
+                    kind == "ceiling" and (axis != 1 or side == 1)
+                ):
+                    continue  # only the floor's top and the ceiling's underside face the room
                 if b.get("kind") == "wall" and (
                     val <= lo_all[axis] + 1e-6 or val >= hi_all[axis] - 1e-6
                 ):
@@ -59,12 +66,26 @@ def sample_boxes(
     areas = np.array([f[3] for f in faces])
     n_in = int(n_points * (1 - outlier_ratio))
     counts = rng.multinomial(n_in, areas / areas.sum())
+    walls = [b for b in boxes if b.get("kind") == "wall"]
     pts = []
     for (o, u, v, _), c in zip(faces, counts, strict=True):
         if c:
             s, t = rng.random((2, c, 1))
-            pts.append(o + s * u + t * v)
-    pts = np.vstack(pts) + rng.normal(0, noise_m, (n_in, 3))
+            q = o + s * u + t * v
+            if u[1] == 0 and v[1] == 0:
+                # Floor and ceiling run under the walls: that part is never seen.
+                inside = np.ones(len(q), bool)
+                for w in walls:
+                    inside &= ~(
+                        (q[:, 0] > w["min"][0])
+                        & (q[:, 0] < w["max"][0])
+                        & (q[:, 2] > w["min"][2])
+                        & (q[:, 2] < w["max"][2])
+                    )
+                q = q[inside]
+            pts.append(q)
+    pts = np.vstack(pts)
+    pts = pts + rng.normal(0, noise_m, pts.shape)
     n_out = n_points - n_in
     if room is not None:
         lo_all, hi_all = np.zeros(3), np.asarray(room, float)
