@@ -128,6 +128,21 @@ class Router:
                 return t
         return -1
 
+    def _nearest_triangle(self, p, max_d: float = 1e-6) -> int:
+        i0 = int((p[0] - self._grid_lo[0]) // self._cell)
+        j0 = int((p[1] - self._grid_lo[1]) // self._cell)
+        best, best_d = -1, max_d
+        for i in range(i0 - 1, i0 + 2):
+            for j in range(j0 - 1, j0 + 2):
+                if not (0 <= i < self._shape[0] and 0 <= j < self._shape[1]):
+                    continue
+                k = i * self._shape[1] + j
+                for t in self._indices[self._indptr[k] : self._indptr[k + 1]]:
+                    d = math.dist(p, self._closest_in_triangle(t, p))
+                    if d <= best_d:
+                        best, best_d = t, d
+        return best
+
     def snap(self, p, max_snap_m: float = 1.0, what: str = "point") -> tuple[tuple, int, float]:
         """(point on the mesh, its triangle, distance moved)."""
         p = (float(p[0]), float(p[1]))
@@ -143,14 +158,9 @@ class Router:
             )
         t = self.locate(q)
         if t < 0:
-            # The nearest point lies on a mesh edge; step a hair inside so it is located.
-            step = 1e-6
-            q2 = (
-                q[0] + (q[0] - p[0]) / max(d, 1e-12) * step,
-                q[1] + (q[1] - p[1]) / max(d, 1e-12) * step,
-            )
-            t = self.locate(q2)
-            q = q2 if t >= 0 else q
+            # The nearest point lies on the mesh's boundary, where rounding can put it a hair
+            # outside every triangle: take the triangle nearest to it.
+            t = self._nearest_triangle(q)
         if t < 0:
             raise RouteError(f"{what} could not be placed on the navigation mesh")
         return q, t, d
