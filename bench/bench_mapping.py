@@ -1,0 +1,320 @@
+"""Mapping benchmark: registered ratio, fragments, GCP-aligned camera-centre error, wall
+time per stage, scaling, pair selection, grow against rebuild, bad photos, real sets.
+
+    RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_mapping.py \
+        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,robust,datasets]
+
+Parts (each adds its section to bench/results/mapping.json, so they can run separately):
+- features: feature budget / image size trade-off on the first 75 photos;
+- scaling: default build of the first 75, 150, 300 photos (capture order) and of all;
+- pairs: on the first 150 photos, windowed only / windowed + retrieval / exhaustive;
+- grow: build the first half of the photos, grow with the second half, beside the full
+  build's time;
+- robust: the first 150 photos + a truncated JPEG + a photo of another place;
+- datasets: tum-fr3-office (its published intrinsics) and virtual-gallery (12 mapping
+  photos; camera centres against its ground truth after a similarity alignment).
+Subsets take the first N photos of the scene in capture order, with the scene's GCPs that
+fall inside them (at least 3 are needed; the scene has one every few metres of the walk).
+Every figure is one run on a 2-core machine that other work shared at the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline import mapbundle, parallel  # noqa: E402
+from pipeline.mapping import BuildOptions, build_map, grow_map  # noqa: E402
+from pipeline.mapping.database import CameraSpec  # noqa: E402
+from pipeline.mapping.georef import camera_centres, umeyama  # noqa: E402
+from pipeline.mapping.pairs import PairMode  # noqa: E402
+
+DATASETS = ROOT.parent / "shared" / "datasets"
+RESULTS = ROOT / "bench" / "results" / "mapping.json"
+
+
+def r(v, nd=4):
+    return None if v is None else round(float(v), nd)
+
+
+def truth_of(scene: Path) -> dict[str, np.ndarray]:
+    rows = json.loads((scene / "ground_truth" / "images.json").read_text())
+    return {d["name"]: np.array(d["position"]) for d in rows}
+
+
+def subset(scene: Path, n: int | None, work: Path, extra: dict[str, Path] | None = None):
+    """A photo dir with the first n photos (links) and a GCP file restricted to them."""
+    photos = sorted((scene / "images").iterdir())[:n]
+    d = work / f"photos-{n or 'all'}-{len(extra or {})}"
+    if d.exists():
+        shutil.rmtree(d)
+    d.mkdir(parents=True)
+    for p in photos:
+        os.symlink(p.resolve(), d / p.name)
+    for name, src in (extra or {}).items():
+        os.symlink(src.resolve(), d / name) if src.exists() else None
+    names = {p.name for p in photos}
+    lines = (scene / "ground_truth" / "gcp.csv").read_text().splitlines()
+    keep = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in names]
+    gcp = work / f"gcp-{n or 'all'}.csv"
+    gcp.write_text("\n".join(keep) + "\n")
+    return d, (gcp if len(keep) >= 4 else None), len(photos)
+
+
+def centre_errors(bundle_dir: str, truth: dict[str, np.ndarray], align: bool = False) -> dict:
+    c = camera_centres(mapbundle.load(bundle_dir).reconstruction())
+    names = [n for n in c if n in truth]
+    if not names:
+        return {}
+    src = np.array([c[n] for n in names])
+    dst = np.array([truth[n] for n in names])
+    if align:
+        src = umeyama(src, dst).apply(src)
+    e = np.linalg.norm(src - dst, axis=1)
+    return {
+        "median_m": r(np.median(e)),
+        "p95_m": r(np.percentile(e, 95)),
+        "max_m": r(e.max()),
+        "n": len(e),
+    }
+
+
+def run(photos, out: Path, gcp=None, options=None, truth=None, align=False, label="") -> dict:
+    if out.exists():
+        shutil.rmtree(out)
+    t0 = time.perf_counter()
+    s = build_map(photos, out, gcp=gcp, options=options or BuildOptions())
+    wall = time.perf_counter() - t0
+    row = {
+        "label": label,
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "fragments": s.fragments,
+        "pairs_matched": s.pairs_matched,
+        "pairs_verified": s.pairs_verified,
+        "points": s.points,
+        "reproj_px": s.mean_reprojection_error_px,
+        "metric": s.metric,
+        "timings_s": s.timings_s,
+        "wall_s": r(wall, 1),
+        "failures": s.failures,
+    }
+    if truth:
+        row["centre_error"] = centre_errors(s.bundle_dir, truth, align=align)
+    print(
+        f"  {label:<28} {row['registered']}/{row['photos']} reg, {row['fragments']} frag, "
+        f"{row['pairs_matched']} pairs, {row['wall_s']} s, err {row.get('centre_error')}",
+        file=sys.stderr,
+    )
+    return row
+
+
+def table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
+    def get(row, key):
+        v = row
+        for k in key.split("."):
+            v = v.get(k) if isinstance(v, dict) else None
+        return "" if v is None else str(v)
+
+    widths = [max(len(h), *(len(get(x, k)) for x in rows)) for h, k in cols]
+    lines = ["  ".join(h.ljust(w) for (h, _), w in zip(cols, widths, strict=True))]
+    for x in rows:
+        lines.append("  ".join(get(x, k).ljust(w) for (_, k), w in zip(cols, widths, strict=True)))
+    return "\n".join(lines)
+
+
+MAIN_COLS = [
+    ("run", "label"),
+    ("photos", "photos"),
+    ("reg", "registered"),
+    ("ratio", "registered_ratio"),
+    ("frag", "fragments"),
+    ("pairs", "pairs_matched"),
+    ("feat s", "timings_s.features"),
+    ("match s", "timings_s.matching"),
+    ("map s", "timings_s.mapping"),
+    ("merge s", "timings_s.merging"),
+    ("total s", "timings_s.total"),
+    ("err med m", "centre_error.median_m"),
+    ("err p95 m", "centre_error.p95_m"),
+]
+
+
+def part_features(scene, work, truth):
+    rows = []
+    for side, feats in [(800, 1024), (1024, 2048), (1024, 4096), (1600, 4096)]:
+        d, gcp, _ = subset(scene, 75, work)
+        o = replace(
+            BuildOptions(localization_index=False),
+            features=replace(BuildOptions().features, max_long_side=side, max_num_features=feats),
+        )
+        rows.append(run(d, work / "b", gcp, o, truth, label=f"side {side}, {feats} features"))
+    return rows
+
+
+def part_scaling(scene, work, truth, sizes):
+    rows = []
+    for n in sizes:
+        d, gcp, k = subset(scene, n, work)
+        rows.append(run(d, work / "b", gcp, BuildOptions(), truth, label=f"first {k}"))
+    return rows
+
+
+def part_pairs(scene, work, truth, n=150):
+    rows = []
+    for mode in (PairMode.WINDOWED, PairMode.WINDOWED_RETRIEVAL, PairMode.EXHAUSTIVE):
+        d, gcp, k = subset(scene, n, work)
+        o = replace(
+            BuildOptions(localization_index=False), pairs=replace(BuildOptions().pairs, mode=mode)
+        )
+        rows.append(run(d, work / "b", gcp, o, truth, label=f"{mode.value} ({k})"))
+    return rows
+
+
+def part_grow(scene, work, truth):
+    photos = sorted((scene / "images").iterdir())
+    half = len(photos) // 2
+    d1, gcp1, _ = subset(scene, half, work)
+    base = run(d1, work / "base", gcp1, BuildOptions(), truth, label=f"first half ({half})")
+    d2 = work / "second-half"
+    shutil.rmtree(d2, ignore_errors=True)
+    d2.mkdir()
+    for p in photos[half:]:
+        os.symlink(p.resolve(), d2 / p.name)
+    out = work / "grown"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    s = grow_map(work / "base", d2, out)
+    wall = time.perf_counter() - t0
+    grown = {
+        "label": f"grow +{len(photos) - half}",
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "registered_new": s.registered_new,
+        "fragments": s.fragments,
+        "pairs_matched": s.pairs_matched,
+        "timings_s": s.timings_s,
+        "wall_s": r(wall, 1),
+        "centre_error": centre_errors(s.bundle_dir, truth),
+    }
+    full_dir, gcp_all, _ = subset(scene, None, work)
+    full = run(
+        full_dir, work / "full", gcp_all, BuildOptions(), truth, label=f"rebuild ({len(photos)})"
+    )
+    return {"base": base, "grow": grown, "rebuild": full}
+
+
+def part_robust(scene, work, truth, n=150):
+    first = sorted((scene / "images").iterdir())[0]
+    corrupt = work / "corrupt.jpg"
+    corrupt.write_bytes(first.read_bytes()[: first.stat().st_size // 3])
+    extra = {"0050b.jpg": corrupt}
+    tum = DATASETS / "tum-fr3-office" / "rgb"
+    if tum.is_dir():
+        extra["0100b.png"] = sorted(tum.iterdir())[0]
+    d, gcp, k = subset(scene, n, work, extra)
+    return run(d, work / "b", gcp, BuildOptions(), truth, label=f"{k} + corrupt + unrelated")
+
+
+def gallery_photos(work: Path):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_mapping_build import _gallery_truth  # the same parser the test uses
+
+    photos, truth = _gallery_truth()
+    d = work / "gallery"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir()
+    for name, p in photos:
+        os.symlink(p.resolve(), d / name)
+    return d, truth
+
+
+def part_datasets(work):
+    rows = []
+    tum = DATASETS / "tum-fr3-office" / "rgb"
+    if tum.is_dir():
+        o = replace(BuildOptions(), camera=CameraSpec("PINHOLE", (535.4, 539.2, 320.1, 247.6)))
+        rows.append(run(tum, work / "tum", None, o, label="tum-fr3-office"))
+    if (DATASETS / "virtual-gallery").is_dir():
+        d, truth = gallery_photos(work)
+        rows.append(
+            run(d, work / "gal", None, BuildOptions(), truth, align=True, label="virtual-gallery")
+        )
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--scene", default=str(ROOT / "data" / "scenes" / "full-1"))
+    ap.add_argument("--parts", default="features,scaling,pairs,grow,robust,datasets")
+    ap.add_argument("--sizes", default="75,150,300")
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args()
+    scene = Path(args.scene)
+    truth = truth_of(scene)
+    out = Path(args.out)
+    results = json.loads(out.read_text()) if out.exists() else {}
+    results["machine"] = {
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "note": "one run per figure; the machine was shared with other work",
+    }
+    results["scene"] = {"path": str(scene), "photos": len(truth)}
+    work = Path(tempfile.mkdtemp(prefix="bench-mapping-"))
+    parallel.init()
+    try:
+        for part in args.parts.split(","):
+            print(f"== {part}", file=sys.stderr)
+            if part == "features":
+                results["features"] = part_features(scene, work, truth)
+                print(table(results["features"], MAIN_COLS))
+            elif part == "scaling":
+                sizes = [int(x) for x in args.sizes.split(",")]
+                results["scaling"] = part_scaling(scene, work, truth, sizes)
+                print(table(results["scaling"], MAIN_COLS))
+            elif part == "pairs":
+                results["pairs"] = part_pairs(scene, work, truth)
+                print(table(results["pairs"], MAIN_COLS))
+            elif part == "grow":
+                g = part_grow(scene, work, truth)
+                results["grow"] = g
+                print(table([g["base"], g["grow"], g["rebuild"]], MAIN_COLS))
+            elif part == "robust":
+                results["robust"] = part_robust(scene, work, truth)
+                print(table([results["robust"]], MAIN_COLS))
+                for f in results["robust"]["failures"]:
+                    print(f"  failed: {f['name']}: {f['reason']}")
+            elif part == "datasets":
+                results["datasets"] = part_datasets(work)
+                print(table(results["datasets"], MAIN_COLS))
+            else:
+                raise SystemExit(f"unknown part {part!r}")
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(results, indent=2))
+            tmp.replace(out)
+    finally:
+        parallel.shutdown()
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
