@@ -174,7 +174,13 @@ def _navigation_step(bundle: Path, work: Path, ctx: JobContext, lo: float, hi: f
         ctx.stage("navigation", hi, "navigation already built by an earlier attempt")
         return json.loads(done.read_text())
     ctx.stage("navigation", lo, "building floor plan and navigation mesh")
-    nav = _summary_dict(build_navigation(bundle))
+    try:
+        nav = _summary_dict(build_navigation(bundle))
+    except ValueError as exc:
+        # The map still localises without navigation: publish it and say why routes fail.
+        nav = {"available": False, "reason": f"navigation build failed: {exc}"}
+    if nav.get("available") is False:
+        ctx.log(f"navigation: none for this version ({nav.get('reason')})")
     done.write_text(json.dumps(nav, default=str))
     ctx.stage("navigation", hi, "navigation built")
     return nav
@@ -271,6 +277,7 @@ class StageProgress:
         self.ctx, self.job_stage, self.lo, self.hi = ctx, job_stage, lo, hi
         self.started: list[str] = []
         self._last = 0.0
+        self._max = 0.0
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         if stage not in self.started:
@@ -282,6 +289,8 @@ class StageProgress:
         share = _BUILD_STAGES.get(stage, 0.02)
         frac = before + share * (done / total if total else 0.0)
         frac = min(1.0, frac / sum(_BUILD_STAGES.values()))
+        # A stage entered again (merging rounds) must not move the bar backwards.
+        frac = self._max = max(frac, self._max)
         now = time.monotonic()
         if line or now - self._last > 0.5 or (total and done == total):
             self._last = now

@@ -1,0 +1,84 @@
+"""The operator dashboard in headless Chromium (Debian's, driven by Playwright): it follows
+the small scene's build job live to completion, and the map page draws the top view.
+Screenshots go to tests/artifacts/."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]  # fmt: skip
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists() and shutil.which("chromium") is None:
+        pytest.skip("Debian's chromium is not installed")
+    ARTIFACTS.mkdir(exist_ok=True)
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+def test_dashboard_follows_the_build_and_draws_the_map(browser, svc_stack, svc_build_job):
+    job_id = svc_build_job["job_id"]
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}")
+    samples: list[tuple[str, float, str]] = []
+    shot_running = False
+    deadline = time.monotonic() + 900
+    while time.monotonic() < deadline:
+        page.wait_for_selector("[data-state]", timeout=30_000)
+        state = page.get_attribute("[data-state]", "data-state")
+        progress = float(page.get_attribute(".bar", "data-progress"))
+        samples.append((state, progress, page.inner_text("#stage")))
+        if state == "running" and 0.1 < progress < 0.9 and not shot_running:
+            page.screenshot(path=ARTIFACTS / "dashboard_job_running.png", full_page=True)
+            shot_running = True
+        if state in ("succeeded", "failed"):
+            break
+        page.wait_for_timeout(1000)
+    page.wait_for_timeout(700)  # one more poll renders the result card
+    page.screenshot(path=ARTIFACTS / "dashboard_job_done.png", full_page=True)
+    assert state == "succeeded", page.inner_text("#failure") + svc_stack.tail("worker")
+
+    # The page showed the job moving through its stages, and the bar never went back.
+    running = [s for s in samples if s[0] == "running"]
+    assert any(0.0 < p < 1.0 for _, p, _ in running), samples[:20]
+    assert len({stage for _, _, stage in running}) >= 2, samples[:20]
+    assert all(a[1] <= b[1] for a, b in zip(samples, samples[1:], strict=False)), samples
+    assert "zz_corrupt.jpg" in page.inner_text("#outcome")  # the skipped photo is reported
+    assert "published" in page.inner_text("#log").lower()
+
+    page.goto(f"{svc_stack.base_url}/dashboard/")
+    page.wait_for_selector(f"tr[data-job='{job_id}']")
+    page.screenshot(path=ARTIFACTS / "dashboard_jobs.png", full_page=True)
+
+    page.goto(f"{svc_stack.base_url}/dashboard/maps/small")
+    page.wait_for_selector("canvas[data-drawn]", timeout=120_000)
+    cams = int(page.get_attribute("#topview", "data-drawn"))
+    assert cams >= 40
+    # Pixels that are neither the white background nor empty: the view was drawn.
+    inked = page.evaluate(
+        """() => { const c = document.getElementById('topview');
+             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+             let n = 0; for (let i = 0; i < d.length; i += 4)
+               if (d[i+3] > 0 && (d[i] < 200 || d[i+1] < 200 || d[i+2] < 200)) n++;
+             return n / (c.width * c.height); }"""
+    )
+    assert inked > 0.02, inked
+    assert page.inner_text("#stats").count("yes (GCP)") == 1
+    page.screenshot(path=ARTIFACTS / "dashboard_map.png", full_page=True)
+    page.close()
