@@ -52,14 +52,17 @@ class FloorplanParams:
     # Obstacles higher than this above the floor do not block a walking person (m); points
     # above it are kept only for the room outline.
     max_obstacle_height_m: float = 2.4
-    # Statistical outlier removal (open3d): neighbours and standard-deviation ratio.
+    # Statistical outlier removal (open3d): neighbours and standard-deviation ratio. Mild:
+    # the map's points already passed track-length and reprojection checks, and a strict
+    # ratio removes the sparse points of table tops and chairs (measured on the small
+    # scene's reconstruction: walkable precision 0.957 at 2.5 -> 0.961 at 4).
     outlier_neighbors: int = 16
-    outlier_std_ratio: float = 2.5
+    outlier_std_ratio: float = 4.0
     # Sparse points between obstacles (mismatched features, floating noise) would chain
     # obstacles together through the 0.5 m gap: a point needs this many others within
     # `density_radius_m` in plan to count.
     density_radius_m: float = 0.15
-    min_neighbors: int = 4
+    min_neighbors: int = 2
     # Plan grid for clustering (m): points are binned first so that a dense cloud does not
     # produce millions of neighbour pairs.
     grid_m: float = 0.05
@@ -67,13 +70,22 @@ class FloorplanParams:
     cluster_gap_m: float = 0.5
     # Smaller clusters are noise.
     min_points: int = 10
-    # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull).
-    hull_ratio: float = 0.3
+    # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull). A photo
+    # map samples furniture sparsely (table corners, a chair's back), and tight hulls of
+    # such clusters leave C shapes that routes cut through: on the small scene's
+    # reconstruction the obstacle IoU was 0.45 at 0.3 and 0.53 at 1.0.
+    hull_ratio: float = 1.0
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
     # Room outline: concave hull ratio of the wall points and camera centres.
-    room_hull_ratio: float = 0.05
+    # Room outline: concave hull whose edges are at most this long (m). Walls of a photo
+    # map are sampled only where they have texture (posters, shelves), so the outline must
+    # bridge plain stretches; shorter edges would carve into the room between them.
+    room_hull_edge_m: float = 2.5
+    # A hull edge inside the outline's minimum rotated rectangle with map points along
+    # less than this share of its length is a bridge over a plain wall, not a wall.
+    room_wall_support: float = 0.5
     # Points within this distance of the room outline are wall (m).
     wall_band_m: float = 0.15
     # Free-floor slivers narrower than twice this are removed (m): nobody walks there and
@@ -165,6 +177,44 @@ def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> f
     return float(edges[k])
 
 
+def _room_outline(cells: np.ndarray, p: FloorplanParams) -> Polygon:
+    """Concave hull with edges up to `room_hull_edge_m`, completed to its minimum rotated
+    rectangle where the hull only bridges a plain stretch of wall.
+
+    A hull edge that cuts a corner of the rectangle is either a real wall (an L-shaped
+    room: points all along it) or a bridge over walls without features (points only at its
+    ends). Bridged pieces are filled, real walls kept."""
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(cells)
+    e = np.vstack([tri.simplices[:, [0, 1]], tri.simplices[:, [1, 2]], tri.simplices[:, [2, 0]]])
+    lengths = np.linalg.norm(cells[e[:, 0]] - cells[e[:, 1]], axis=1)
+    lo, hi = float(lengths.min()), float(lengths.max())
+    # GEOS takes the limit as a ratio of the triangulation's edge-length range.
+    ratio = float(np.clip((p.room_hull_edge_m - lo) / max(hi - lo, 1e-9), 0.0, 1.0))
+    hull = _largest(_as_polygon(shapely.concave_hull(shapely.multipoints(cells), ratio=ratio)))
+    rect = shapely.orient_polygons(hull.minimum_rotated_rectangle)
+    gaps = _as_polygon(rect.difference(hull))
+    tree = cKDTree(cells)
+    room = hull
+    for piece in getattr(gaps, "geoms", [gaps]):
+        if piece.is_empty or piece.area < 0.25:
+            continue
+        inner = piece.boundary.difference(rect.exterior.buffer(0.05))
+        if inner.is_empty or inner.length <= 0:
+            continue
+        samples = np.array(
+            [inner.interpolate(d).coords[0] for d in np.arange(0.0, inner.length, 0.1)]
+        )
+        supported = tree.query_ball_point(samples, 0.2, return_length=True) > 0
+        if supported.mean() < p.room_wall_support:
+            room = room.union(piece)
+    room = _largest(_as_polygon(room))
+    if room.area >= 0.995 * rect.area:
+        return rect
+    return room.simplify(p.simplify_m)
+
+
 def _estimate_floor(y: np.ndarray, p: FloorplanParams) -> float:
     """Height of the densest 2 cm layer within +-`floor_search_m` of y = 0, or 0 when the
     cloud has no clear floor layer there (then y = 0 is the best we know)."""
@@ -175,7 +225,9 @@ def _estimate_floor(y: np.ndarray, p: FloorplanParams) -> float:
         near, bins=np.arange(-p.floor_search_m, p.floor_search_m + 1e-9, 0.02)
     )
     k = int(np.argmax(hist))
-    if hist[k] < 3 * np.median(hist):
+    # A floor layer is a clear peak holding a fair share of the cloud; a photo map of
+    # plain floor tiles has next to no floor points, and then y = 0 stands.
+    if hist[k] < 3 * np.median(hist) or hist[k] < 0.02 * len(y):
         return 0.0
     sel = near[(near >= edges[k] - 0.02) & (near < edges[k + 1] + 0.02)]
     return float(np.median(sel))
@@ -250,11 +302,12 @@ def build_floorplan(
     if (not_ceiling & ~floor).sum() < 100:
         raise FloorplanError("almost every point is floor or ceiling: no walls or furniture")
     cells, _, counts = _grid_cells(xz, 2 * p.grid_m)
-    room_cells = np.vstack([cells[counts >= 2], cam_xz])
-    room = shapely.concave_hull(shapely.multipoints(room_cells), ratio=p.room_hull_ratio)
-    room = _largest(_as_polygon(room)).simplify(p.simplify_m)
+    near = cKDTree(cells).query_ball_point(cells, 0.3, return_length=True)
+    room_cells = np.vstack([cells[(counts >= 2) | (near >= 2)], cam_xz])
+    room = _room_outline(room_cells, p)
     if room.is_empty or room.area < 1.0:
         raise FloorplanError("room outline is empty or smaller than 1 m^2: is the map metric?")
+    stats["room_vertices"] = len(room.exterior.coords) - 1
     ring = room.exterior
 
     cand = not_ceiling & ~floor & ~near_cam & (y < p.max_obstacle_height_m)
