@@ -3,7 +3,14 @@
 import numpy as np
 import pytest
 
-from pipeline.geometry import Pose, heading_deg, look_pose, matrix_from_quat, quat_from_matrix, rotation_error_deg
+from pipeline.geometry import (
+    Pose,
+    heading_deg,
+    look_pose,
+    matrix_from_quat,
+    quat_from_matrix,
+    rotation_error_deg,
+)
 
 
 @pytest.mark.parametrize("heading", [-179.0, -90.0, 0.0, 33.0, 90.0, 179.0])

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from shapely.geometry import LineString, Point, shape
+from shapely.geometry import LineString, shape
 
 from pipeline.geometry import Pose
 from pipeline.scene import generate as gen
@@ -75,8 +75,12 @@ def test_floorplan_ground_truth(small_scene):
     fp = _load(small_scene, "floorplan.geojson")
     kinds = [f["properties"]["kind"] for f in fp["features"]]
     assert kinds.count("boundary") == 1 and kinds.count("walkable") == 1
-    room = shape(next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "boundary"))
-    walk = shape(next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "walkable"))
+    room = shape(
+        next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "boundary")
+    )
+    walk = shape(
+        next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "walkable")
+    )
     obstacles = [f for f in fp["features"] if f["properties"]["kind"] == "obstacle"]
     assert len(obstacles) >= 6 and all(f["properties"]["height_m"] > 0.3 for f in obstacles)
     union = shape(obstacles[0]["geometry"]).union(shape(obstacles[1]["geometry"]))
@@ -88,8 +92,12 @@ def test_floorplan_ground_truth(small_scene):
 
 def test_route_cases_are_shortest_and_clear(small_scene):
     fp = _load(small_scene, "floorplan.geojson")
-    room = shape(next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "boundary"))
-    obstacles = [shape(f["geometry"]) for f in fp["features"] if f["properties"]["kind"] == "obstacle"]
+    room = shape(
+        next(f["geometry"] for f in fp["features"] if f["properties"]["kind"] == "boundary")
+    )
+    obstacles = [
+        shape(f["geometry"]) for f in fp["features"] if f["properties"]["kind"] == "obstacle"
+    ]
     routes = _load(small_scene, "routes.json")
     assert len(routes) >= 5
     free = free_space(room, obstacles, 0.25).buffer(1e-5)
@@ -111,7 +119,9 @@ def test_gcps_are_true_camera_centres(small_scene):
         rows = list(csv.DictReader(f))
     assert 4 <= len(rows) <= 8
     for r in rows:
-        assert [float(r[k]) for k in "xyz"] == pytest.approx(images[r["image"]]["position"], abs=1e-3)
+        assert [float(r[k]) for k in "xyz"] == pytest.approx(
+            images[r["image"]]["position"], abs=1e-3
+        )
 
 
 def test_blank_and_moved_queries_show_what_they_claim(small_scene):
@@ -141,7 +151,9 @@ def test_render_is_deterministic_for_a_seed(small_scene):
     assert Pose.from_json(images[i]["cam_from_world"]).t == pytest.approx(shots[i].pose.t)
     gen._RENDERERS["main"] = Renderer(scene, 1)
     try:
-        rgb = gen._render_job(("main", shots[i].pose.R, shots[i].pose.t, gen.Lighting(), [1, 1, i], None))
+        rgb = gen._render_job(
+            ("main", shots[i].pose.R, shots[i].pose.t, gen.Lighting(), [1, 1, i], None)
+        )
     finally:
         gen._RENDERERS.clear()
     tmp = small_scene.parent / f".determinism-{i}.jpg"
@@ -169,19 +181,66 @@ def test_photos_have_texture_for_sift(small_scene):
 
 def test_cli_reuses_a_render_and_prints_json(small_scene, tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "indoornav", "scene", "generate", "--seed", "1", "--size", "small", "--out", str(small_scene), "--json"],
-        capture_output=True, text=True, check=True, timeout=60,
+        [
+            sys.executable,
+            "-m",
+            "indoornav",
+            "scene",
+            "generate",
+            "--seed",
+            "1",
+            "--size",
+            "small",
+            "--out",
+            str(small_scene),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
     )
     meta = json.loads(out.stdout)
     assert meta["counts"]["images"] == len(list((small_scene / "images").iterdir()))
     assert "reusing" in out.stderr
     sheet = tmp_path / "sheet.png"
-    subprocess.run([sys.executable, "-m", "indoornav", "scene", "contact-sheet", str(small_scene), "--out", str(sheet)], check=True, timeout=60)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "indoornav",
+            "scene",
+            "contact-sheet",
+            str(small_scene),
+            "--out",
+            str(sheet),
+        ],
+        check=True,
+        timeout=60,
+    )
     assert sheet.stat().st_size > 10_000
 
 
 def test_cli_rejects_bad_input(tmp_path):
-    bad = subprocess.run([sys.executable, "-m", "indoornav", "scene", "generate", "--size", "huge", "--out", str(tmp_path)], capture_output=True, text=True)
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "indoornav",
+            "scene",
+            "generate",
+            "--size",
+            "huge",
+            "--out",
+            str(tmp_path),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode != 0 and "invalid choice" in bad.stderr
-    missing = subprocess.run([sys.executable, "-m", "indoornav", "scene", "contact-sheet", str(tmp_path)], capture_output=True, text=True)
+    missing = subprocess.run(
+        [sys.executable, "-m", "indoornav", "scene", "contact-sheet", str(tmp_path)],
+        capture_output=True,
+        text=True,
+    )
     assert missing.returncode == 2 and "not a rendered scene" in missing.stderr

@@ -25,7 +25,13 @@ def _plain_reconstruction(images: Path, work: Path, camera_model: str, camera_pa
     reader.camera_params = camera_params
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.sift.max_num_features = 3000
-    pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader, extraction_options=extraction)
+    pycolmap.extract_features(
+        db,
+        images,
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+    )
     pycolmap.match_exhaustive(db)
     models = pycolmap.incremental_mapping(db, images, work / "sparse")
     assert models, "pycolmap built no model"
@@ -33,11 +39,16 @@ def _plain_reconstruction(images: Path, work: Path, camera_model: str, camera_pa
 
 
 def test_small_scene_reconstructs_into_one_model(small_scene, tmp_path):
-    truth = {im["name"]: np.array(im["position"]) for im in json.loads((small_scene / "ground_truth" / "images.json").read_text())}
+    truth = {
+        im["name"]: np.array(im["position"])
+        for im in json.loads((small_scene / "ground_truth" / "images.json").read_text())
+    }
     meta = json.loads((small_scene / "ground_truth" / "scene.json").read_text())
     rec = _plain_reconstruction(small_scene / "images", tmp_path, "SIMPLE_RADIAL")
     ratio = rec.num_reg_images() / len(truth)
-    print(f"small scene: {rec.num_reg_images()}/{len(truth)} registered ({ratio:.1%}), {rec.num_points3D()} points")
+    print(
+        f"small scene: {rec.num_reg_images()}/{len(truth)} registered ({ratio:.1%}), {rec.num_points3D()} points"
+    )
     assert ratio >= 0.90
     # The reconstruction matches the ground truth up to a similarity: the poses and the
     # intrinsics written beside the photos are the ones the photos were rendered with.
@@ -46,13 +57,18 @@ def test_small_scene_reconstructs_into_one_model(small_scene, tmp_path):
     gt = np.array([truth[n] for n in names])
     T = umeyama(est, gt)
     err = np.linalg.norm(T.apply(est) - gt, axis=1)
-    print(f"camera centre error after alignment: median {np.median(err) * 100:.2f} cm, max {err.max() * 100:.2f} cm")
+    print(
+        f"camera centre error after alignment: median {np.median(err) * 100:.2f} cm, max {err.max() * 100:.2f} cm"
+    )
     assert np.median(err) < 0.03 and np.percentile(err, 95) < 0.10
     cam = next(iter(rec.cameras.values()))
     assert cam.params[0] == pytest.approx(meta["camera"]["params"][0], rel=0.02)
 
 
-@pytest.mark.skipif(not (DATASETS / "tum-fr3-office" / "rgb").is_dir(), reason="../shared/datasets/tum-fr3-office is absent")
+@pytest.mark.skipif(
+    not (DATASETS / "tum-fr3-office" / "rgb").is_dir(),
+    reason="../shared/datasets/tum-fr3-office is absent",
+)
 def test_tum_office_reconstructs_into_one_model(tmp_path):
     images = DATASETS / "tum-fr3-office" / "rgb"
     n = len(list(images.glob("*.png")))

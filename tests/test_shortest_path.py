@@ -27,7 +27,7 @@ def test_detour_around_a_wall_matches_the_analytic_length():
     assert length == pytest.approx(path_length(path))
     assert LineString(path).within(free.buffer(1e-5))
     # Analytic: corners of the grown wall at (4.95, 4) and (5.05, 4), each a circle of r.
-    c1, c2 = np.array([4.95, 4.0]), np.array([5.05, 4.0])
+    c1 = np.array([4.95, 4.0])  # the left corner; the right one mirrors it
     d = np.linalg.norm(c1 - a)
     tangent = math.sqrt(d * d - r * r)
     ang_a = math.atan2(*(c1 - a)[::-1]) + math.asin(r / d)  # direction of the tangent

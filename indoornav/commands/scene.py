@@ -8,14 +8,18 @@ import json
 def register(sub) -> None:
     p = sub.add_parser("scene", help="rendered indoor scenes with ground truth")
     ss = p.add_subparsers(dest="scene_command", required=True)
-    g = ss.add_parser("generate", help="render a library-like room, its photos and its ground truth")
+    g = ss.add_parser(
+        "generate", help="render a library-like room, its photos and its ground truth"
+    )
     g.add_argument("--seed", type=int, default=1)
     g.add_argument("--size", choices=["small", "full"], default="small")
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")
     g.add_argument("--json", action="store_true", help="print the scene summary as JSON")
     g.set_defaults(func=_generate)
-    c = ss.add_parser("contact-sheet", help="write a PNG of a few photos beside the true floor plan")
+    c = ss.add_parser(
+        "contact-sheet", help="write a PNG of a few photos beside the true floor plan"
+    )
     c.add_argument("scene_dir")
     c.add_argument("--out", default=None, help="PNG path (default SCENE_DIR/contact_sheet.png)")
     c.set_defaults(func=_contact_sheet)
@@ -29,7 +33,9 @@ def _generate(args) -> int:
         print(json.dumps(meta))
     else:
         c = meta["counts"]
-        print(f"{args.out}: {c['images']} photos, {c['queries']} queries ({meta['scene']}, seed {meta['seed']})")
+        print(
+            f"{args.out}: {c['images']} photos, {c['queries']} queries ({meta['scene']}, seed {meta['seed']})"
+        )
     return 0
 
 

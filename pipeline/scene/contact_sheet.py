@@ -11,7 +11,9 @@ import numpy as np
 from pipeline.geometry import Pose
 
 
-def draw_floorplan(gt: Path, px_per_m: float = 36.0, highlight: dict[str, tuple] | None = None) -> np.ndarray:
+def draw_floorplan(
+    gt: Path, px_per_m: float = 36.0, highlight: dict[str, tuple] | None = None
+) -> np.ndarray:
     """Top view, x to the right and z downwards: the room, the obstacles (grey), every
     camera (dot with a heading tick), and highlighted cameras labelled."""
     fp = json.loads((gt / "floorplan.geojson").read_text())
@@ -43,7 +45,9 @@ def draw_floorplan(gt: Path, px_per_m: float = 36.0, highlight: dict[str, tuple]
         c, d = pose.center, pose.viewing_direction
         p0 = to_px(c[0], c[2])
         p1 = to_px(c[0] + 0.35 * d[0], c[2] + 0.35 * d[2])
-        color = {"loop_cw": (200, 80, 0), "loop_ccw": (0, 120, 220), "aisle": (0, 160, 0)}.get(im["segment"], (160, 0, 160))
+        color = {"loop_cw": (200, 80, 0), "loop_ccw": (0, 120, 220), "aisle": (0, 160, 0)}.get(
+            im["segment"], (160, 0, 160)
+        )
         cv2.line(img, p0, p1, color, 1, cv2.LINE_AA)
         cv2.circle(img, p0, 2, color, -1)
     for label, (x, z, heading) in (highlight or {}).items():
@@ -51,13 +55,24 @@ def draw_floorplan(gt: Path, px_per_m: float = 36.0, highlight: dict[str, tuple]
         h = np.radians(heading)
         p1 = to_px(x + 0.9 * np.cos(h), z + 0.9 * np.sin(h))
         cv2.arrowedLine(img, p0, p1, (0, 0, 255), 2, cv2.LINE_AA, tipLength=0.3)
-        cv2.putText(img, label, (p0[0] + 5, p0[1] - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            label,
+            (p0[0] + 5, p0[1] - 5),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (0, 0, 255),
+            1,
+            cv2.LINE_AA,
+        )
     cv2.putText(img, "x ->", (pad, H - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     cv2.putText(img, "z down", (W - 70, H - 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     return img
 
 
-def write_contact_sheet(scene_dir: str | Path, out: str | Path, n: int = 6, thumb_w: int = 320) -> Path:
+def write_contact_sheet(
+    scene_dir: str | Path, out: str | Path, n: int = 6, thumb_w: int = 320
+) -> Path:
     scene_dir, out = Path(scene_dir), Path(out)
     gt = scene_dir / "ground_truth"
     images = json.loads((gt / "images.json").read_text())
@@ -68,10 +83,14 @@ def write_contact_sheet(scene_dir: str | Path, out: str | Path, n: int = 6, thum
     for k, item in enumerate(picks):
         folder = "queries" if "variant" in item else "images"
         rgb = cv2.imread(str(scene_dir / folder / item["name"]))
-        th = cv2.resize(rgb, (thumb_w, int(rgb.shape[0] * thumb_w / rgb.shape[1])), interpolation=cv2.INTER_AREA)
+        th = cv2.resize(
+            rgb, (thumb_w, int(rgb.shape[0] * thumb_w / rgb.shape[1])), interpolation=cv2.INTER_AREA
+        )
         label = f"{k + 1}: {item['name']}"
         cv2.rectangle(th, (0, 0), (thumb_w, 22), (0, 0, 0), -1)
-        cv2.putText(th, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        cv2.putText(
+            th, label, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA
+        )
         thumbs.append(th)
         if "variant" not in item:
             highlight[str(k + 1)] = (item["position"][0], item["position"][2], item["heading_deg"])
@@ -80,7 +99,9 @@ def write_contact_sheet(scene_dir: str | Path, out: str | Path, n: int = 6, thum
     grid = np.vstack(rows)
     plan = draw_floorplan(gt, highlight=highlight)
     scale = grid.shape[1] / plan.shape[1]
-    plan = cv2.resize(plan, (grid.shape[1], int(plan.shape[0] * scale)), interpolation=cv2.INTER_AREA)
+    plan = cv2.resize(
+        plan, (grid.shape[1], int(plan.shape[0] * scale)), interpolation=cv2.INTER_AREA
+    )
     sheet = np.vstack([grid, np.full((8, grid.shape[1], 3), 255, np.uint8), plan])
     out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(out), sheet)

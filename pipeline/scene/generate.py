@@ -32,8 +32,24 @@ SENSOR_WIDTH_MM = 6.4  # a typical phone main sensor
 CAMERA = Camera(width=800, height=600, f=628.0, k=-0.03)
 
 QUERY_COUNTS = {
-    "small": {"mapping": 3, "novel": 3, "lighting": 3, "blur": 3, "moved": 3, "outside": 2, "blank": 2},
-    "full": {"mapping": 10, "novel": 10, "lighting": 10, "blur": 10, "moved": 6, "outside": 6, "blank": 4},
+    "small": {
+        "mapping": 3,
+        "novel": 3,
+        "lighting": 3,
+        "blur": 3,
+        "moved": 3,
+        "outside": 2,
+        "blank": 2,
+    },
+    "full": {
+        "mapping": 10,
+        "novel": 10,
+        "lighting": 10,
+        "blur": 10,
+        "moved": 6,
+        "outside": 6,
+        "blank": 4,
+    },
 }
 ROUTE_COUNTS = {"small": 6, "full": 24}
 GCP_COUNT = 6
@@ -96,7 +112,9 @@ def _render_job(job: tuple) -> np.ndarray:
     return _sensor_noise(rgb, rng)
 
 
-def _render_all(jobs: list[tuple], paths: list[Path], workers: int, progress: Callable[[int, int], None]) -> None:
+def _render_all(
+    jobs: list[tuple], paths: list[Path], workers: int, progress: Callable[[int, int], None]
+) -> None:
     ctx = mp.get_context("fork")
     done = 0
     if workers <= 1:
@@ -129,7 +147,10 @@ def _sees(pose: Pose, point: np.ndarray, max_dist: float = 6.0) -> bool:
     if p[2] <= 0.5 or p[2] > max_dist:
         return False
     uv = CAMERA.project(p[None])[0]
-    return 0.2 * CAMERA.width < uv[0] < 0.8 * CAMERA.width and 0.2 * CAMERA.height < uv[1] < 0.85 * CAMERA.height
+    return (
+        0.2 * CAMERA.width < uv[0] < 0.8 * CAMERA.width
+        and 0.2 * CAMERA.height < uv[1] < 0.85 * CAMERA.height
+    )
 
 
 def make_queries(scene: lay.Scene, shots, size: str, rng) -> list[Query]:
@@ -154,7 +175,10 @@ def make_queries(scene: lay.Scene, shots, size: str, rng) -> list[Query]:
         pose = None
         while pose is None:
             pose = perturbed(scene, pick(), rng, 1.0, (20.0, 35.0), pitch=(-12.0, 8.0))
-            if pose is not None and min(np.linalg.norm(pose.center - b.center) for b in bases) < 0.4:
+            if (
+                pose is not None
+                and min(np.linalg.norm(pose.center - b.center) for b in bases) < 0.4
+            ):
                 pose = None
         add("novel", True, pose)
     label = scene.movable[0]
@@ -170,7 +194,9 @@ def make_queries(scene: lay.Scene, shots, size: str, rng) -> list[Query]:
     while sum(q.variant == "outside" for q in out) < counts["outside"]:
         c = (rng.uniform(1.0, ann.width - 1.0), 1.55, rng.uniform(1.0, ann.depth - 1.0))
         if lay.free_of_obstacles(ann, c[0], c[2], CLEARANCE):
-            add("outside", False, look_pose(c, rng.uniform(-180, 180), rng.uniform(-5, 2)), ann.name)
+            add(
+                "outside", False, look_pose(c, rng.uniform(-180, 180), rng.uniform(-5, 2)), ann.name
+            )
     spans = list(scene.blank_spans)
     for k in range(counts["blank"]):
         wall, a, b = spans[k % len(spans)]
@@ -219,7 +245,17 @@ def floorplan_geojson(scene: lay.Scene) -> dict:
 
     feats = [feat(scene.room, {"kind": "boundary"})]
     for b in scene.obstacles:
-        feats.append(feat(b.footprint, {"kind": "obstacle", "label": b.label, "object": b.kind, "height_m": round(b.max[1], 3)}))
+        feats.append(
+            feat(
+                b.footprint,
+                {
+                    "kind": "obstacle",
+                    "label": b.label,
+                    "object": b.kind,
+                    "height_m": round(b.max[1], 3),
+                },
+            )
+        )
     feats.append(feat(scene.walkable(), {"kind": "walkable"}))
     return {"type": "FeatureCollection", "features": feats}
 
@@ -242,7 +278,13 @@ def _bar(label: str):
     return progress
 
 
-def generate(out: str | os.PathLike, seed: int = 1, size: str = "small", workers: int | None = None, contact_sheet: bool = True) -> dict:
+def generate(
+    out: str | os.PathLike,
+    seed: int = 1,
+    size: str = "small",
+    workers: int | None = None,
+    contact_sheet: bool = True,
+) -> dict:
     """Render the scene into `out`; returns the contents of ground_truth/scene.json.
     An existing complete render for the same seed and size is reused."""
     out = Path(out)
@@ -271,7 +313,9 @@ def generate(out: str | os.PathLike, seed: int = 1, size: str = "small", workers
     _log(f"scene: rendering {len(shots)} mapping photos of {scene.name} into {out}")
     t1 = time.perf_counter()
     names = [f"{i:04d}.jpg" for i in range(len(shots))]
-    jobs = [("main", s.pose.R, s.pose.t, Lighting(), [seed, 1, i], None) for i, s in enumerate(shots)]
+    jobs = [
+        ("main", s.pose.R, s.pose.t, Lighting(), [seed, 1, i], None) for i, s in enumerate(shots)
+    ]
     _render_all(jobs, [out / "images" / n for n in names], workers, _bar("mapping photos"))
     timings["mapping_photos"] = time.perf_counter() - t1
 
@@ -281,14 +325,34 @@ def generate(out: str | os.PathLike, seed: int = 1, size: str = "small", workers
     for i, q in enumerate(queries):
         key = {"moved": "moved", "outside": "annex"}.get(q.variant, "main")
         light = dim if q.variant == "lighting" else Lighting()
-        qjobs.append((key, q.pose.R, q.pose.t, light, [seed, 2, i], "blur" if q.variant == "blur" else None))
+        qjobs.append(
+            (key, q.pose.R, q.pose.t, light, [seed, 2, i], "blur" if q.variant == "blur" else None)
+        )
     _render_all(qjobs, [out / "queries" / q.name for q in queries], workers, _bar("query photos"))
     timings["query_photos"] = time.perf_counter() - t2
 
     t3 = time.perf_counter()
     gt = out / "ground_truth"
-    _write_json(gt / "images.json", [{"name": n, **_pose_json(s.pose), "segment": s.segment} for n, s in zip(names, shots, strict=True)])
-    _write_json(gt / "queries.json", [{"name": q.name, "variant": q.variant, "positive": q.positive, "room": q.room, **_pose_json(q.pose)} for q in queries])
+    _write_json(
+        gt / "images.json",
+        [
+            {"name": n, **_pose_json(s.pose), "segment": s.segment}
+            for n, s in zip(names, shots, strict=True)
+        ],
+    )
+    _write_json(
+        gt / "queries.json",
+        [
+            {
+                "name": q.name,
+                "variant": q.variant,
+                "positive": q.positive,
+                "room": q.room,
+                **_pose_json(q.pose),
+            }
+            for q in queries
+        ],
+    )
     _write_json(gt / "floorplan.geojson", floorplan_geojson(scene))
     _write_json(gt / "boxes.json", [b.to_json() for b in scene.boxes])
     gcp_idx = np.linspace(0, len(shots) - 1, GCP_COUNT + 2)[1:-1].round().astype(int)

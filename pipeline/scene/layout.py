@@ -8,7 +8,6 @@ jitter and the photographer's walk.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -51,7 +50,12 @@ class Box:
         )
 
     def to_json(self) -> dict:
-        return {"label": self.label, "kind": self.kind, "min": list(self.min), "max": list(self.max)}
+        return {
+            "label": self.label,
+            "kind": self.kind,
+            "min": list(self.min),
+            "max": list(self.max),
+        }
 
 
 @dataclass(frozen=True)
@@ -80,7 +84,10 @@ class Scene:
 
     def with_moved_object(self) -> Scene:
         label, dx, dz = self.movable
-        return replace(self, boxes=tuple(b.moved(dx, dz) if b.label.startswith(label) else b for b in self.boxes))
+        return replace(
+            self,
+            boxes=tuple(b.moved(dx, dz) if b.label.startswith(label) else b for b in self.boxes),
+        )
 
 
 def _room_shell(W: float, D: float, H: float) -> list[Box]:
@@ -103,40 +110,88 @@ def _shelf_row(label: str, x0: float, z0: float, x1: float, z1: float, h: float)
 
 
 def _wall_case(label: str, x0, z0, x1, z1, h: float, front: str) -> Box:
-    return Box(label, "shelf", (x0, 0, z0), (x1, h, z1), {front: "books", "py": "wood"}, default="wood", obstacle=True)
+    return Box(
+        label,
+        "shelf",
+        (x0, 0, z0),
+        (x1, h, z1),
+        {front: "books", "py": "wood"},
+        default="wood",
+        obstacle=True,
+    )
 
 
 def _table(label: str, cx: float, cz: float, sx: float, sz: float, h: float = 0.75) -> list[Box]:
-    top = Box(label, "table", (cx - sx / 2, h - 0.04, cz - sz / 2), (cx + sx / 2, h, cz + sz / 2), default="wood", obstacle=True)
+    top = Box(
+        label,
+        "table",
+        (cx - sx / 2, h - 0.04, cz - sz / 2),
+        (cx + sx / 2, h, cz + sz / 2),
+        default="wood",
+        obstacle=True,
+    )
     legs = []
     for i, (ex, ez) in enumerate(((-1, -1), (-1, 1), (1, -1), (1, 1))):
         lx, lz = cx + ex * (sx / 2 - 0.06), cz + ez * (sz / 2 - 0.06)
-        legs.append(Box(f"{label}_leg{i}", "table_leg", (lx - 0.03, 0, lz - 0.03), (lx + 0.03, h - 0.04, lz + 0.03), default="metal"))
+        legs.append(
+            Box(
+                f"{label}_leg{i}",
+                "table_leg",
+                (lx - 0.03, 0, lz - 0.03),
+                (lx + 0.03, h - 0.04, lz + 0.03),
+                default="metal",
+            )
+        )
     return [top, *legs]
 
 
 def _chair(label: str, cx: float, cz: float, facing: str) -> list[Box]:
     s = 0.22
-    seat = Box(label, "chair", (cx - s, 0, cz - s), (cx + s, 0.46, cz + s), default="fabric", obstacle=True)
+    seat = Box(
+        label, "chair", (cx - s, 0, cz - s), (cx + s, 0.46, cz + s), default="fabric", obstacle=True
+    )
     # The backrest stands on the side away from the table the chair faces.
     off = {"pz": (0, -1), "nz": (0, 1), "px": (-1, 0), "nx": (1, 0)}[facing]
     bx, bz = cx + off[0] * (s - 0.03), cz + off[1] * (s - 0.03)
     hx, hz = (s, 0.03) if off[0] == 0 else (0.03, s)
-    back = Box(f"{label}_back", "chair_back", (bx - hx, 0.46, bz - hz), (bx + hx, 0.92, bz + hz), default="fabric")
+    back = Box(
+        f"{label}_back",
+        "chair_back",
+        (bx - hx, 0.46, bz - hz),
+        (bx + hx, 0.92, bz + hz),
+        default="fabric",
+    )
     return [seat, back]
 
 
 def _pillar(label: str, cx: float, cz: float, H: float, s: float = 0.5) -> Box:
-    return Box(label, "pillar", (cx - s / 2, 0, cz - s / 2), (cx + s / 2, H, cz + s / 2), default="concrete", obstacle=True)
+    return Box(
+        label,
+        "pillar",
+        (cx - s / 2, 0, cz - s / 2),
+        (cx + s / 2, H, cz + s / 2),
+        default="concrete",
+        obstacle=True,
+    )
 
 
 def _cabinet(label: str, x0, z0, x1, z1, h: float, front: str) -> Box:
-    return Box(label, "cabinet", (x0, 0, z0), (x1, h, z1), {front: "cabinet"}, default="painted", obstacle=True)
+    return Box(
+        label,
+        "cabinet",
+        (x0, 0, z0),
+        (x1, h, z1),
+        {front: "cabinet"},
+        default="painted",
+        obstacle=True,
+    )
 
 
 def _lamps(W: float, D: float, H: float, spacing: float) -> tuple[tuple[float, float, float], ...]:
     nx, nz = max(1, round(W / spacing)), max(1, round(D / spacing))
-    return tuple(((i + 0.5) * W / nx, H - 0.02, (j + 0.5) * D / nz) for i in range(nx) for j in range(nz))
+    return tuple(
+        ((i + 0.5) * W / nx, H - 0.02, (j + 0.5) * D / nz) for i in range(nx) for j in range(nz)
+    )
 
 
 def library(size: str) -> Scene:
@@ -158,9 +213,24 @@ def library(size: str) -> Scene:
         boxes.append(_cabinet("cabinet_1", 8.0, 0.0, 11.0, 0.5, 1.0, "pz"))
         boxes.append(_cabinet("cabinet_2", 13.0, 0.0, 15.0, 0.5, 1.3, "pz"))
         boxes.append(_cabinet("cabinet_3", 18.5, 12.5, 22.5, 13.0, 1.1, "nz"))
-        boxes.append(Box("desk", "desk", (2.6, 0, 5.6), (3.8, 1.0, 7.6), {"nx": "cabinet", "px": "cabinet"}, default="wood", obstacle=True))
+        boxes.append(
+            Box(
+                "desk",
+                "desk",
+                (2.6, 0, 5.6),
+                (3.8, 1.0, 7.6),
+                {"nx": "cabinet", "px": "cabinet"},
+                default="wood",
+                obstacle=True,
+            )
+        )
         return Scene(
-            "library-full", W, D, H, tuple(boxes), _lamps(W, D, H, 4.0),
+            "library-full",
+            W,
+            D,
+            H,
+            tuple(boxes),
+            _lamps(W, D, H, 4.0),
             blank_spans=(("wall_east", 5.8, 7.2), ("wall_south", 3.2, 4.6)),
             movable=("chair_1a", -0.6, -0.35),
         )
@@ -175,9 +245,24 @@ def library(size: str) -> Scene:
         boxes += _chair("chair_1b", 9.6, 4.05, "nz")
         boxes.append(_pillar("pillar_1", 9.3, 5.6, H))
         boxes.append(_cabinet("cabinet_1", 6.0, 0.0, 8.0, 0.45, 1.1, "pz"))
-        boxes.append(Box("desk", "desk", (2.2, 0, 3.4), (3.0, 1.0, 4.8), {"nx": "cabinet", "px": "cabinet"}, default="wood", obstacle=True))
+        boxes.append(
+            Box(
+                "desk",
+                "desk",
+                (2.2, 0, 3.4),
+                (3.0, 1.0, 4.8),
+                {"nx": "cabinet", "px": "cabinet"},
+                default="wood",
+                obstacle=True,
+            )
+        )
         return Scene(
-            "library-small", W, D, H, tuple(boxes), _lamps(W, D, H, 3.5),
+            "library-small",
+            W,
+            D,
+            H,
+            tuple(boxes),
+            _lamps(W, D, H, 3.5),
             blank_spans=(("wall_east", 3.4, 4.8), ("wall_south", 4.4, 5.8)),
             movable=("chair_1a", -0.5, -0.3),
         )

@@ -67,7 +67,9 @@ class Lighting:
     lamps_off: tuple[int, ...] = ()
 
 
-def _material(rng, name: str, b: Box, face: str, w_m: float, h_m: float, scene: Scene) -> np.ndarray:
+def _material(
+    rng, name: str, b: Box, face: str, w_m: float, h_m: float, scene: Scene
+) -> np.ndarray:
     if name == "books":
         return tx.books(rng, w_m, h_m, PPM)
     if name == "wall":
@@ -196,7 +198,9 @@ class Renderer:
         it is computed once per lighting, not per pixel."""
         if light not in self._light_cache:
             maps = []
-            for origin, u, v, n, (w_m, h_m) in zip(self.origin, self.u, self.v, self.normal, self.size, strict=True):
+            for origin, u, v, n, (w_m, h_m) in zip(
+                self.origin, self.u, self.v, self.normal, self.size, strict=True
+            ):
                 gw, gh = int(w_m * LPM) + 2, int(h_m * LPM) + 2
                 a, b = np.meshgrid((np.arange(gw) + 0.5) / LPM, (np.arange(gh) + 0.5) / LPM)
                 p = origin + a[..., None] * u + b[..., None] * v

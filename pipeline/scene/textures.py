@@ -114,7 +114,7 @@ def books(rng, w_m, h_m, ppm) -> np.ndarray:
                 scale = bw / 34.0
                 _text(patch, rng, bh * 0.08, bw * 0.72, scale, _contrast(color), max(1, bw // 16))
                 patch = cv2.rotate(patch, cv2.ROTATE_90_COUNTERCLOCKWISE)
-                img[bottom - bh : bottom, x : x + bw] = patch[: bh, : bw]
+                img[bottom - bh : bottom, x : x + bw] = patch[:bh, :bw]
             cv2.line(img, (x + bw - 1, bottom - bh), (x + bw - 1, bottom - 1), (25, 20, 15), 1)
             x += bw
         y = bottom + board
@@ -172,7 +172,7 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
     `blank_spans` ((start_m, end_m) along the wall) bare."""
     color = _hsv(rng, s=(0.05, 0.25), v=(0.75, 0.92))
     img = plain(rng, w_m, h_m, ppm, color, grain=3.0, cell_m=0.3)
-    w, h = img.shape[1], img.shape[0]
+    h = img.shape[0]
     skirting = int(0.12 * ppm)
     img[h - skirting :] = np.clip(np.array(color) * 0.55, 0, 255).astype(np.uint8)
     rail = int(0.9 * ppm)  # a chair rail at 0.9 m keeps even bare stretches from being flat
@@ -188,9 +188,7 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
         top = rng.uniform(0.6, 1.4) if art.shape[0] > 0.3 * ppm else rng.uniform(0.5, 1.0)
         paste(img, art, int(x * ppm), int(top * ppm))
         x += pw + rng.uniform(0.15, 0.7)
-    img[h - rail : h - rail + max(2, int(0.03 * ppm))] = (
-        np.array(color) * 0.75
-    ).astype(np.uint8)
+    img[h - rail : h - rail + max(2, int(0.03 * ppm))] = (np.array(color) * 0.75).astype(np.uint8)
     return img
 
 
@@ -237,9 +235,17 @@ def cabinet(rng, w_m, h_m, ppm) -> np.ndarray:
     for i in range(cols):
         for j in range(rows):
             x0, y0 = int(i * dw), int(j * dh)
-            cv2.rectangle(img, (x0 + 2, y0 + 2), (int(x0 + dw) - 3, int(y0 + dh) - 3), (40, 40, 40), 2)
+            cv2.rectangle(
+                img, (x0 + 2, y0 + 2), (int(x0 + dw) - 3, int(y0 + dh) - 3), (40, 40, 40), 2
+            )
             cx = int(x0 + dw / 2)
-            cv2.rectangle(img, (cx - int(dw * 0.2), int(y0 + dh * 0.62)), (cx + int(dw * 0.2), int(y0 + dh * 0.7)), (60, 60, 60), -1)
+            cv2.rectangle(
+                img,
+                (cx - int(dw * 0.2), int(y0 + dh * 0.62)),
+                (cx + int(dw * 0.2), int(y0 + dh * 0.7)),
+                (60, 60, 60),
+                -1,
+            )
             label = np.full((max(4, int(dh * 0.25)), max(4, int(dw * 0.45)), 3), 240, np.uint8)
             _text(label, rng, 2, label.shape[0] * 0.75, label.shape[0] / 34.0, (20, 20, 20), 1)
             paste(img, label, cx - label.shape[1] // 2, int(y0 + dh * 0.18))

@@ -58,7 +58,9 @@ class Walker:
         for k in range(1, n + 1):
             self.shoot(x, z, angle_wrap(start + delta * k / n), segment)
 
-    def walk(self, path: list[tuple[float, float]], offset: float, segment: str, closed=False) -> None:
+    def walk(
+        self, path: list[tuple[float, float]], offset: float, segment: str, closed=False
+    ) -> None:
         """Walk a polyline, camera turned `offset` degrees off the walking direction (positive
         turns towards +heading), turning on the spot at each corner."""
         pts = [np.array(p, float) for p in path]
@@ -109,7 +111,9 @@ def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot
     return w.shots
 
 
-def perturbed(scene: Scene, base: Pose, rng, max_shift: float, yaw: tuple[float, float], pitch=(-6.0, 3.0)) -> Pose | None:
+def perturbed(
+    scene: Scene, base: Pose, rng, max_shift: float, yaw: tuple[float, float], pitch=(-6.0, 3.0)
+) -> Pose | None:
     """A view near `base`: shifted up to max_shift in plan, turned by a yaw in `yaw` (deg,
     either sign), or None when that spot is not free."""
     for _ in range(50):
@@ -119,5 +123,7 @@ def perturbed(scene: Scene, base: Pose, rng, max_shift: float, yaw: tuple[float,
         if not free_of_obstacles(scene, c[0], c[2], CLEARANCE):
             continue
         dyaw = rng.uniform(*yaw) * rng.choice([-1, 1])
-        return look_pose(c, angle_wrap(base.heading_deg + dyaw), rng.uniform(*pitch), rng.uniform(-2, 2))
+        return look_pose(
+            c, angle_wrap(base.heading_deg + dyaw), rng.uniform(*pitch), rng.uniform(-2, 2)
+        )
     return None
