@@ -8,6 +8,7 @@ the client fetches next, are drawn from the same route and version.
 from __future__ import annotations
 
 import threading
+import time
 import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -108,12 +109,15 @@ def route(
     goal = _position(body.to, store, versions, map_id)
     version = versions.require_current(map_id)
     nav = mapdata.navigation_of(versions, map_id)
+    t0 = time.perf_counter()
     try:
         r = nav.route(start, goal, heading_deg=body.heading_deg)
     except ValueError as exc:  # RouteError: outside the walkable area, unreachable, ...
         raise HTTPException(status_code=400, detail=str(exc)) from None
-    rid = ROUTES.put(_Kept(map_id, version, nav, r))
     answer = nav.route_answer(r)
+    # The query itself, without HTTP and JSON: what the navigation's latency goal is about.
+    answer["elapsed_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
+    rid = ROUTES.put(_Kept(map_id, version, nav, r))
     base = f"/v1/maps/{map_id}"
     for i, ins in enumerate(answer["instructions"]):
         ins["image_url"] = f"{base}/images/{rid}-{i}" if nav.has_image(r, i) else None

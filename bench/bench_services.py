@@ -1,0 +1,321 @@
+"""Services benchmark: /localize latency with 8 concurrent clients on the full scene, and
+/route latency while a build job runs on the same machine.
+
+    RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_services.py \\
+        [--scene data/scenes/full-1] [--bundle DIR] [--clients 8] [--queries 96]
+
+What runs: a redis-server, one Celery worker and the gateway (uvicorn, its own process),
+as `indoornav serve` starts them, on a local store in a temporary INDOORNAV_HOME. The map
+of the full scene comes from `--bundle` (a bundle directory some earlier build left,
+published into the store as is) or is built through the queue (upload + build job; its
+wall time is reported too). Then:
+- localize: a warm-up of 4 queries, then `--clients` threads send the scene's query
+  photos (every variant, cycled) until `--queries` answers; latency is the HTTP round trip
+  seen by the client; the server's own `elapsed_ms` is reported beside it;
+- route: 300 routes between the scene's route cases (routes.json ends, both directions)
+  on an idle machine, then routes sent back to back while a build job of the small scene
+  runs through the same worker, until it finishes (at most 3000). `elapsed_ms` is the
+  route query inside the service; the round trip adds HTTP and JSON.
+Percentiles are nearest-rank. Every figure is one run on a 2-core machine that other
+work shared at the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import httpx  # noqa: E402
+
+RESULTS = ROOT / "bench" / "results" / "services.json"
+
+
+def pct(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    v = sorted(values)
+    return round(v[min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))], 2)
+
+
+def summary(values: list[float]) -> dict:
+    return {
+        "n": len(values),
+        "p50": pct(values, 0.50),
+        "p95": pct(values, 0.95),
+        "p99": pct(values, 0.99),
+        "max": round(max(values), 2) if values else None,
+    }
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"{url}: server exited with {proc.returncode}")
+        try:
+            if httpx.get(url, timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise RuntimeError(f"{url} did not answer within {timeout} s")
+
+
+def upload(client: httpx.Client, scene: Path, map_id: str) -> str:
+    photos = sorted((scene / "images").glob("*.jpg"))
+    files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
+    files.append(("gcp", ("gcp.csv", (scene / "ground_truth" / "gcp.csv").read_bytes())))
+    r = client.post(f"/v1/maps/{map_id}/photosets", files=files, data={"mode": "build"})
+    r.raise_for_status()
+    return r.json()["job_id"]
+
+
+def wait_job(
+    client: httpx.Client, job_id: str, label: str, timeout: float = 7200, stages=None
+) -> dict:
+    deadline = time.monotonic() + timeout
+    last = ""
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if stages is not None and job["stage"] not in stages:
+            stages.append(job["stage"])
+        line = f"{label}: {job['state']} {job['stage']} {job['progress'] * 100:.0f}%"
+        if line != last:
+            print(line, file=sys.stderr, flush=True)
+            last = line
+        if job["state"] in ("succeeded", "failed"):
+            return job
+        time.sleep(1.0)
+    raise RuntimeError(f"{label}: job {job_id} did not finish in {timeout} s")
+
+
+def bench_localize(client: httpx.Client, scene: Path, map_id: str, clients: int, total: int):
+    queries = json.loads((scene / "ground_truth" / "queries.json").read_text())
+    photos = [(q["name"], (scene / "queries" / q["name"]).read_bytes(), q) for q in queries]
+    url = f"/v1/maps/{map_id}/localize"
+    for name, data, _ in photos[:4]:  # warm-up: pools started, index loaded
+        client.post(url, files={"image": (name, data, "image/jpeg")}).raise_for_status()
+    lat, server, outcomes = [], [], []
+    lock = threading.Lock()
+    counter = iter(range(total))
+
+    def run() -> None:
+        with httpx.Client(base_url=str(client.base_url), timeout=120) as c:
+            while True:
+                with lock:
+                    i = next(counter, None)
+                if i is None:
+                    return
+                name, data, q = photos[i % len(photos)]
+                t0 = time.perf_counter()
+                r = c.post(url, files={"image": (name, data, "image/jpeg")})
+                ms = (time.perf_counter() - t0) * 1e3
+                body = r.json()
+                with lock:
+                    lat.append(ms)
+                    server.append(float(body.get("elapsed_ms", 0.0)))
+                    outcomes.append((q["positive"], bool(body.get("found"))))
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=run) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    pos = [f for p, f in outcomes if p]
+    neg = [f for p, f in outcomes if not p]
+    return {
+        "clients": clients,
+        "requests": len(lat),
+        "wall_s": round(wall, 2),
+        "throughput_per_s": round(len(lat) / wall, 2),
+        "round_trip_ms": summary(lat),
+        "server_elapsed_ms": summary(server),
+        "found_ratio_positive": round(sum(pos) / len(pos), 3) if pos else None,
+        "found_ratio_negative": round(sum(neg) / len(neg), 3) if neg else None,
+    }
+
+
+def route_cases(scene: Path) -> list[tuple[list[float], list[float]]]:
+    cases = json.loads((scene / "ground_truth" / "routes.json").read_text())
+    out = []
+    for c in cases:
+        out += [(c["from"], c["to"]), (c["to"], c["from"])]
+    return out
+
+
+def send_routes(client, map_id, cases, stop, limit) -> tuple[list[float], list[float], int]:
+    lat, server, refused = [], [], 0
+    i = 0
+    while i < limit and not stop():
+        a, b = cases[i % len(cases)]
+        t0 = time.perf_counter()
+        r = client.post(
+            f"/v1/maps/{map_id}/route", json={"from": {"position": a}, "to": {"position": b}}
+        )
+        ms = (time.perf_counter() - t0) * 1e3
+        if r.status_code == 200:
+            lat.append(ms)
+            server.append(r.json()["elapsed_ms"])
+        else:
+            refused += 1
+        i += 1
+    return lat, server, refused
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", type=Path, default=ROOT / "data" / "scenes" / "full-1")
+    ap.add_argument("--load-scene", type=Path, default=ROOT / "data" / "scenes" / "small-1")
+    ap.add_argument("--bundle", type=Path, default=None, help="publish this bundle instead")
+    ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--queries", type=int, default=96)
+    ap.add_argument("--keep", type=Path, default=None, help="INDOORNAV_HOME to keep/reuse")
+    args = ap.parse_args()
+
+    from contracts.storage import LocalStore
+    from pipeline import mapbundle
+
+    home = args.keep or Path(tempfile.mkdtemp(prefix="bench-services-"))
+    home.mkdir(parents=True, exist_ok=True)
+    rport, gport = free_port(), free_port()
+    env = {
+        **os.environ,
+        "RAY_AUTH_MODE": "disabled",
+        "INDOORNAV_HOME": str(home),
+        "INDOORNAV_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
+    }
+    procs: list[subprocess.Popen] = []
+    logs = open(home / "bench-processes.log", "ab")  # noqa: SIM115
+    results: dict = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "note": "2-core machine shared with other work during the run"},
+        "scene": str(args.scene),
+    }  # fmt: skip
+    try:
+        procs.append(subprocess.Popen(
+            ["redis-server", "--port", str(rport), "--bind", "127.0.0.1", "--save", "",
+             "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs))  # fmt: skip
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
+             "--pool", "solo", "-Q", "indoornav", "-n", "bench@%h", "--without-gossip",
+             "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
+            stderr=logs))  # fmt: skip
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
+             "--port", str(gport), "--log-level", "warning"], cwd=ROOT, env=env, stdout=logs,
+            stderr=logs))  # fmt: skip
+        base = f"http://127.0.0.1:{gport}"
+        wait_http(base + "/healthz", procs[-1])
+        client = httpx.Client(base_url=base, timeout=600)
+        map_id = "bench-full"
+        store = LocalStore(home)
+        if mapbundle.current(store, map_id) is None:
+            if args.bundle is not None:
+                version = mapbundle.publish(store, map_id, args.bundle)
+                results["map"] = {"source": f"published bundle {args.bundle}", "version": version}
+            else:
+                t0 = time.perf_counter()
+                job = wait_job(client, upload(client, args.scene, map_id), "full build")
+                if job["state"] != "succeeded":
+                    raise RuntimeError(f"full build failed: {job['error']}")
+                results["map"] = {
+                    "source": "built through the queue",
+                    "version": job["result"]["version"],
+                    "upload_and_build_s": round(time.perf_counter() - t0, 1),
+                    "summary": job["result"]["summary"],
+                }
+        else:
+            results["map"] = {"source": f"reused from {home}"}
+        results["map"]["stats"] = client.get(f"/v1/maps/{map_id}").json()["stats"]
+
+        print("localize ...", file=sys.stderr, flush=True)
+        results["localize"] = bench_localize(client, args.scene, map_id, args.clients, args.queries)
+
+        cases = route_cases(args.scene)
+        print("route, idle ...", file=sys.stderr, flush=True)
+        send_routes(client, map_id, cases, lambda: False, 20)  # warm-up: mesh loaded
+        lat, server, refused = send_routes(client, map_id, cases, lambda: False, 300)
+        results["route_idle"] = {"round_trip_ms": summary(lat), "server_elapsed_ms": summary(server),
+                                 "refused": refused}  # fmt: skip
+
+        print("route, during a build ...", file=sys.stderr, flush=True)
+        job_id = upload(client, args.load_scene, "bench-load")
+        while client.get(f"/v1/jobs/{job_id}").json()["stage"] in ("queued", "download"):
+            time.sleep(0.2)  # start measuring once the build computes
+        state: dict = {"done": False}
+        stages: list[str] = []
+
+        def watch() -> None:
+            state["job"] = wait_job(client, job_id, "load build", stages=stages)
+            state["done"] = True
+
+        w = threading.Thread(target=watch)
+        w.start()
+        t0 = time.perf_counter()
+        lat, server, refused = send_routes(client, map_id, cases, lambda: state["done"], 3000)
+        busy_s = time.perf_counter() - t0
+        w.join()
+        results["route_during_build"] = {
+            "round_trip_ms": summary(lat),
+            "server_elapsed_ms": summary(server),
+            "refused": refused,
+            "measured_for_s": round(busy_s, 1),
+            "build_job_state": state["job"]["state"],
+            "build_stages_seen": stages,
+        }  # fmt: skip
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        logs.close()
+        if args.keep is None:
+            shutil.rmtree(home, ignore_errors=True)
+
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=2))
+    L, ri, rb = results["localize"], results["route_idle"], results["route_during_build"]
+    rows = [
+        (f"localize, {L['clients']} clients, round trip", L["round_trip_ms"]),
+        ("localize, server elapsed_ms", L["server_elapsed_ms"]),
+        ("route idle, round trip", ri["round_trip_ms"]),
+        ("route idle, query in service", ri["server_elapsed_ms"]),
+        ("route during build, round trip", rb["round_trip_ms"]),
+        ("route during build, query in service", rb["server_elapsed_ms"]),
+    ]
+    print(f"{'measure (ms)':42} {'n':>5} {'p50':>9} {'p95':>9} {'p99':>9} {'max':>9}")
+    for label, s in rows:
+        print(f"{label:42} {s['n']:>5} {s['p50']!s:>9} {s['p95']!s:>9} {s['p99']!s:>9} "
+              f"{s['max']!s:>9}")  # fmt: skip
+    print(f"localize: {L['throughput_per_s']} answers/s, found {L['found_ratio_positive']} of "
+          f"positives, {L['found_ratio_negative']} of negatives")  # fmt: skip
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
