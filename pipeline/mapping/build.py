@@ -392,13 +392,21 @@ def merge_fragments(
         report.rounds = rnd + 1
         with timer.stage("merging"):
             step = timer.counter("merging", len(pairs))
-            _, verified = match_and_store(
+            results, verified = match_and_store(
                 db, pairs, features, image_ids, cameras, options.match, step
             )
             matched.update(pairs)
             report.pairs_added += len(pairs)
             report.verified_added += verified
-            if verified == 0 and rnd > 0:
+            # Continuing the model costs a global bundle adjustment; it is only worth it
+            # when some outside photo now has a link strong enough to register from.
+            strong = options.mapper.abs_pose_min_num_inliers
+            useful = sum(
+                1
+                for r in results
+                if r.num_inliers >= strong and ((names[r.i] in main) != (names[r.j] in main))
+            )
+            if useful == 0:
                 break
             seed_dir = work / f"merge{rnd}" / "input"
             write_model(models[0], seed_dir)
