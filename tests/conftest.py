@@ -208,3 +208,36 @@ def svc_built_map(svc_stack, svc_build_job) -> dict:
     job = svc_stack.wait_job(svc_build_job["job_id"])
     assert job["state"] == "succeeded", f"{job['error']}\n{svc_stack.tail('worker')}"
     return job
+
+
+# --- localisation (tests/test_localization*.py) ------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def loc_small_bundle(small_scene, tmp_path_factory) -> Path:
+    """A map bundle of the small scene for the localisation tests: SIFT, sequential matching
+    and points triangulated from the true poses (pycolmap), plus the localisation index.
+    Made once per session (~1 min); not the mapping step's build, so that these tests
+    measure localisation alone."""
+    import json
+
+    from pipeline.geometry import Pose
+    from pipeline.localization.index import build_index
+    from pipeline.localization.refmap import build_reference_map
+
+    gt = small_scene / "ground_truth"
+    truth = json.loads((gt / "images.json").read_text())
+    cam = json.loads((gt / "scene.json").read_text())["camera"]
+    poses = {t["name"]: Pose.from_json(t["cam_from_world"]) for t in truth}
+    out = tmp_path_factory.mktemp("loc") / "bundle"
+    build_reference_map(
+        small_scene / "images",
+        out,
+        known_poses=poses,
+        sequential_overlap=5,
+        max_num_features=4096,
+        camera_model=cam["model"],
+        camera_params=",".join(str(p) for p in cam["params"]),
+    )
+    build_index(out)
+    return out

@@ -10,14 +10,17 @@ What it holds:
   keypoints that have a 3D point, and the index of that point: the candidates' side of the
   2D-3D matching;
 - the 3D points (world frame);
-- a visual vocabulary (k-means over a sample of those descriptors) and one L2-normalised
-  TF-IDF bag-of-words vector per photo: retrieval of the top-k candidate photos is one
-  matrix-vector product;
+- two global descriptors per photo, for retrieval of the top-k candidate photos by one
+  matrix-vector product: a TF-IDF bag of words over a 1024-word vocabulary, and VLAD over
+  64 words (both learnt by k-means from a sample of the map's own descriptors);
+- one mean descriptor per 3D point, for direct 2D-3D matching without retrieval;
 - the map's cameras (for the focal prior of photos from the same phone) and its bounds
   (for the pose sanity check).
 
-Retrieval by vocabulary was chosen over direct matching against every 3D point by
-measurement (bench/bench_localization.py --retrieval direct): see bench/results.
+VLAD retrieval is the default, chosen by measurement against the bag of words and direct
+matching (bench/bench_localization.py, bench/results/localization.json): the bag of words
+misses blurred photos, whose fine features fall in other words; direct matching costs
+grow with the number of points in the map.
 """
 
 from __future__ import annotations
@@ -30,16 +33,17 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pycolmap
 
 INDEX_DIR = "index"  # the bundle folder docs/map_bundle.md reserves for it
-INDEX_SCHEMA = "indoornav-locindex/1"
+INDEX_SCHEMA = "indoornav-locindex/2"
 # Vocabulary size: ~ a few words per photo's feature cloud; 1024 words separate a few
 # hundred indoor photos well and assign 4000 query descriptors in a few milliseconds.
 DEFAULT_WORDS = 1024
-VOCAB_SAMPLE = 60000
+# ~25 samples per word: enough for a stable quantisation, and the build stays in seconds.
+VOCAB_SAMPLE = 25000
+VLAD_WORDS = 64
 
 
 class IndexError_(Exception):
@@ -61,6 +65,8 @@ class MapIndex:
     vocab: np.ndarray  # (K, 128) float32 centroids of descriptors scaled to ~unit length
     idf: np.ndarray  # (K,) float32
     bow: np.ndarray  # (n, K) float32, L2-normalised TF-IDF
+    vlad_words: np.ndarray  # (V, 128) float32, unit rows
+    vlad: np.ndarray  # (n, V*128) float32, one unit VLAD vector per photo
     centers: np.ndarray  # (n, 3) camera centres of the map photos
     cameras: list[dict]  # {"model", "width", "height", "params"} per map camera
     image_camera: np.ndarray  # (n,) index into cameras
@@ -93,6 +99,43 @@ def _words(desc_f: np.ndarray, vocab: np.ndarray, vocab_sq: np.ndarray) -> np.nd
     return np.argmax(desc_f @ vocab.T - 0.5 * vocab_sq, axis=1)
 
 
+def kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 6) -> np.ndarray:
+    """Lloyd's k-means with the assignment as one matrix product (OpenCV's k-means takes
+    minutes on a 300-photo map; this takes seconds). Empty clusters are re-seeded. A few
+    iterations suffice: retrieval needs a consistent quantisation, not an optimal one."""
+    centers = x[rng.choice(len(x), size=k, replace=False)].copy()
+    for _ in range(iters):
+        w = _words(x, centers, np.sum(centers**2, axis=1))
+        order = np.argsort(w, kind="stable")
+        ws = w[order]
+        starts = np.flatnonzero(np.r_[True, ws[1:] != ws[:-1]])
+        used = ws[starts]
+        counts = np.diff(np.r_[starts, len(ws)]).astype(np.float32)
+        centers[used] = np.add.reduceat(x[order], starts, axis=0) / counts[:, None]
+        empty = np.setdiff1d(np.arange(k), used)
+        if len(empty):
+            centers[empty] = x[rng.choice(len(x), size=len(empty), replace=False)]
+    return centers
+
+
+def vlad_vector(desc_u8: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """VLAD of a set of descriptors: residuals to the nearest word summed per word,
+    intra-normalised, signed square root, L2. Coarser than the bag of words, and so less
+    hurt by blur or lighting, which change which fine words a photo's features fall in."""
+    k = len(words)
+    if len(desc_u8) == 0:
+        return np.zeros(k * 128, np.float32)
+    d = desc_u8.astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    assign = np.argmax(d @ words.T, axis=1)
+    v = np.zeros((k, 128), np.float32)
+    np.add.at(v, assign, d - words[assign])
+    v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-12
+    v = v.ravel()
+    v = np.sign(v) * np.sqrt(np.abs(v))
+    return v / (np.linalg.norm(v) + 1e-12)
+
+
 def bow_vector(desc_u8: np.ndarray, vocab: np.ndarray, idf: np.ndarray) -> np.ndarray:
     """L2-normalised TF-IDF vector of a set of descriptors."""
     vec = np.zeros(len(vocab), dtype=np.float32)
@@ -108,13 +151,17 @@ def build_index(
     bundle_dir: str | os.PathLike,
     words: int = DEFAULT_WORDS,
     seed: int = 0,
+    image_names: list[str] | None = None,
+    out_dir: str | os.PathLike | None = None,
     log=lambda msg: print(msg, file=sys.stderr),
 ) -> Path:
     """Write the localisation index into `bundle_dir/index/`; returns that folder.
 
-    Idempotent: an existing index newer than the model is kept."""
+    Idempotent: an existing index newer than the model is kept. `image_names` restricts the
+    index to those map photos and `out_dir` writes it elsewhere (the benchmark's maps of
+    75 and 150 photos are such subsets of one model)."""
     bundle = Path(bundle_dir)
-    out = bundle / INDEX_DIR
+    out = Path(out_dir) if out_dir else bundle / INDEX_DIR
     model_dir = _find_model_dir(bundle)
     db_path = _find_database(bundle)
     npz = out / "index.npz"
@@ -123,9 +170,18 @@ def build_index(
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(model_dir)
     reg_ids = sorted(rec.reg_image_ids())
+    if image_names is not None:
+        keep = set(image_names)
+        reg_ids = [i for i in reg_ids if rec.image(i).name in keep]
     if not reg_ids:
         raise IndexError_(f"model in {model_dir} has no registered photo")
-    p3d_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    if image_names is None:
+        p3d_ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+    else:
+        seen = set()
+        for i in reg_ids:
+            seen.update(int(p.point3D_id) for p in rec.image(i).points2D if p.has_point3D())
+        p3d_ids = np.array(sorted(seen), dtype=np.int64)
     if len(p3d_ids) == 0:
         raise IndexError_(f"model in {model_dir} has no 3D point")
     pid_to_idx = {int(p): i for i, p in enumerate(p3d_ids)}
@@ -192,9 +248,7 @@ def build_index(
     k = int(min(words, max(8, len(desc) // 20)))
     sample_idx = rng.choice(len(desc), size=min(VOCAB_SAMPLE, len(desc)), replace=False)
     sample = desc[sample_idx].astype(np.float32) / 512.0
-    cv2.setRNGSeed(seed)
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 15, 1e-4)
-    _, _, vocab = cv2.kmeans(sample, k, None, criteria, 1, cv2.KMEANS_PP_CENTERS)
+    vocab = kmeans(sample, k, rng)
     vocab = vocab.astype(np.float32)
     vocab_sq = np.sum(vocab**2, axis=1)
     tf = np.zeros((len(names), k), dtype=np.float32)
@@ -205,6 +259,13 @@ def build_index(
     idf = np.log((len(names) + 1) / (df + 1)).astype(np.float32) + 1e-3
     bow = tf * idf
     bow /= np.maximum(np.linalg.norm(bow, axis=1, keepdims=True), 1e-12)
+
+    vsample = sample / (np.linalg.norm(sample, axis=1, keepdims=True) + 1e-12)
+    vwords = kmeans(vsample, min(VLAD_WORDS, k), rng)
+    vwords /= np.linalg.norm(vwords, axis=1, keepdims=True) + 1e-12
+    vlad = np.stack(
+        [vlad_vector(desc[offsets[i] : offsets[i + 1]], vwords) for i in range(len(names))]
+    )
 
     centers_a = np.array(centers, dtype=np.float64)
     # Robust extent: a few stray points far outside the room must not widen it.
@@ -241,6 +302,8 @@ def build_index(
         vocab=vocab,
         idf=idf,
         bow=bow.astype(np.float32),
+        vlad_words=vwords.astype(np.float32),
+        vlad=vlad.astype(np.float32),
         centers=centers_a,
         image_camera=np.array(image_camera, dtype=np.int32),
     )
@@ -256,12 +319,17 @@ def build_index(
     return out
 
 
+def index_folder(bundle_dir: str | os.PathLike) -> Path:
+    """The index folder of a bundle, built first if the bundle has none."""
+    folder = Path(bundle_dir) / INDEX_DIR
+    if not (folder / "index.npz").exists():
+        build_index(bundle_dir)
+    return folder
+
+
 def load_index(bundle_dir: str | os.PathLike) -> MapIndex:
     """Load the index of a bundle (building it first if the bundle has none)."""
-    bundle = Path(bundle_dir)
-    folder = bundle / INDEX_DIR
-    if not (folder / "index.npz").exists():
-        build_index(bundle)
+    folder = index_folder(bundle_dir)
     try:
         meta = json.loads((folder / "index.json").read_text())
     except (OSError, ValueError) as exc:
@@ -285,6 +353,8 @@ def load_index(bundle_dir: str | os.PathLike) -> MapIndex:
         vocab=z["vocab"],
         idf=z["idf"],
         bow=z["bow"],
+        vlad_words=z["vlad_words"],
+        vlad=z["vlad"],
         centers=z["centers"],
         cameras=list(meta["cameras"]),
         image_camera=z["image_camera"],

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.localization.index import INDEX_DIR, build_index
+from pipeline.localization.index import index_folder
 from pipeline.localization.matching import Matches, MatchOptions, merge
 from pipeline.localization.pool import (
     Extracted,
@@ -41,12 +41,25 @@ MIN_QUERY_FEATURES = 50
 @dataclass(frozen=True)
 class LocalizerConfig:
     top_k: int = 8
-    retrieval: str = "vocab"  # "vocab" (top-k photos) or "direct" (every 3D point)
+    # Candidates: top-k photos by "vocab" (bag of words), "vlad" or "both"; or "direct":
+    # match against every 3D point, no candidates.
+    retrieval: str = "vlad"
     max_side: int = DEFAULT_MAX_SIDE
     max_features: int = DEFAULT_MAX_FEATURES
+    first_octave: int = 0
+    peak_threshold: float | None = None
     workers: int = 0  # 0: one per core
     match: MatchOptions = field(default_factory=MatchOptions)
     pose: PoseOptions = field(default_factory=PoseOptions)
+
+
+def _version_of(bundle: Path) -> str:
+    """The bundle manifest's version id (set when published), else the folder's name."""
+    try:
+        v = json.loads((bundle / "manifest.json").read_text()).get("version")
+    except (OSError, ValueError):
+        v = None
+    return str(v) if v else bundle.name
 
 
 class _MapState:
@@ -55,8 +68,7 @@ class _MapState:
     def __init__(self, bundle_dir: Path, map_version: str, config: LocalizerConfig):
         self.bundle_dir = bundle_dir
         self.map_version = map_version
-        build_index(bundle_dir)  # no-op when the bundle already has it
-        folder = bundle_dir / INDEX_DIR
+        folder = index_folder(bundle_dir)
         meta = json.loads((folder / "index.json").read_text())
         with np.load(folder / "index.npz") as z:
             self.points = np.array(z["points"])
@@ -65,7 +77,13 @@ class _MapState:
         self.names: list[str] = meta["names"]
         self.meta = meta
         workers = config.workers or os.cpu_count() or 1
-        self.pool = MatcherPool(str(bundle_dir), workers, config.max_side, config.max_features)
+        sift = {
+            "max_side": config.max_side,
+            "max_features": config.max_features,
+            "first_octave": config.first_octave,
+            "peak_threshold": config.peak_threshold,
+        }
+        self.pool = MatcherPool(str(bundle_dir), workers, sift)
         self._active = 0
         self._cv = threading.Condition()
 
@@ -78,15 +96,15 @@ class _MapState:
             self._active -= 1
             self._cv.notify_all()
 
+    def drain_and_close(self, timeout: float | None = None) -> None:
+        with self._cv:
+            self._cv.wait_for(lambda: self._active == 0, timeout)
+        self.pool.shutdown()
+
     def retire(self) -> None:
-        """Shut the pool down once the queries still running on it are done."""
-
-        def wait_and_close():
-            with self._cv:
-                self._cv.wait_for(lambda: self._active == 0)
-            self.pool.shutdown()
-
-        threading.Thread(target=wait_and_close, name="retire-map", daemon=True).start()
+        """Shut the pool down, in the background, once the queries still running on it
+        are done."""
+        threading.Thread(target=self.drain_and_close, name="retire-map", daemon=True).start()
 
 
 class Localizer:
@@ -101,7 +119,7 @@ class Localizer:
         self.config = config or LocalizerConfig()
         bundle = Path(bundle_dir)
         self._lock = threading.Lock()
-        self._state = _MapState(bundle, map_version or bundle.name, self.config)
+        self._state = _MapState(bundle, map_version or _version_of(bundle), self.config)
 
     @property
     def map_version(self) -> str:
@@ -112,15 +130,16 @@ class Localizer:
         finish on the old one, whose workers are then stopped. Loading happens before the
         switch, so no query waits for it."""
         bundle = Path(bundle_dir)
-        new = _MapState(bundle, map_version or bundle.name, self.config)
+        new = _MapState(bundle, map_version or _version_of(bundle), self.config)
         with self._lock:
             old, self._state = self._state, new
         old.retire()
 
-    def close(self) -> None:
+    def close(self, timeout: float = 60.0) -> None:
+        """Stop the workers, after the queries in flight (waits up to `timeout` s)."""
         with self._lock:
             st = self._state
-        st.retire()
+        st.drain_and_close(timeout)
 
     def __enter__(self) -> Localizer:
         return self
@@ -158,7 +177,8 @@ class Localizer:
             out["diagnostics"] = diag
             return out
 
-        ex = st.pool.submit(w_extract_safe, image_bytes, cfg.top_k).result()
+        method = cfg.retrieval if cfg.retrieval != "direct" else "vocab"
+        ex = st.pool.submit(w_extract_safe, image_bytes, cfg.top_k, method).result()
         if isinstance(ex, BadImage):
             raise ex
         assert isinstance(ex, Extracted)

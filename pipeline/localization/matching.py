@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.localization.index import MapIndex, bow_vector
+from pipeline.localization.index import MapIndex, bow_vector, vlad_vector
 
 
 @dataclass(frozen=True)
@@ -40,10 +40,16 @@ def to_unit(desc_u8: np.ndarray) -> np.ndarray:
     return desc_u8.astype(np.float32) * (1.0 / 512.0)
 
 
-def retrieve(index: MapIndex, desc_u8: np.ndarray, k: int) -> list[tuple[int, float]]:
-    """Top-k map photos by TF-IDF cosine similarity: [(photo index, score)], best first."""
-    q = bow_vector(desc_u8, index.vocab, index.idf)
-    scores = index.bow @ q
+def retrieve(
+    index: MapIndex, desc_u8: np.ndarray, k: int, method: str = "vocab"
+) -> list[tuple[int, float]]:
+    """Top-k map photos by cosine similarity of bag-of-words ("vocab"), VLAD ("vlad") or
+    the sum of both ("both"): [(photo index, score)], best first."""
+    scores = np.zeros(index.num_images, np.float32)
+    if method in ("vocab", "both"):
+        scores += index.bow @ bow_vector(desc_u8, index.vocab, index.idf)
+    if method in ("vlad", "both"):
+        scores += index.vlad @ vlad_vector(desc_u8, index.vlad_words)
     k = min(k, len(scores))
     top = np.argpartition(-scores, k - 1)[:k]
     top = top[np.argsort(-scores[top])]

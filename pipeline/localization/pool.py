@@ -38,12 +38,12 @@ class Extracted:
     pid: int
 
 
-def _init(bundle_dir: str, max_side: int, max_features: int) -> None:
+def _init(bundle_dir: str, sift: dict) -> None:
     # One thread per worker: the pool is the parallelism, and oversubscribing two cores
     # with BLAS threads only adds latency.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     index = load_index(bundle_dir)
-    ext = FeatureExtractor(max_side=max_side, max_features=max_features)
+    ext = FeatureExtractor(**sift)
     _STATE.update(index=index, extractor=ext)
     # Warm up: the extractor's first call allocates its pyramid buffers.
     rng = np.random.default_rng(0)
@@ -65,7 +65,7 @@ def w_ping() -> tuple[int, int]:
     return os.getpid(), rss
 
 
-def w_extract_safe(image_bytes: bytes, top_k: int) -> Extracted | BadImage:
+def w_extract_safe(image_bytes: bytes, top_k: int, method: str) -> Extracted | BadImage:
     """Decode, SIFT and retrieval. A bad photo is returned, not raised: it is an answer,
     not a worker failure."""
     try:
@@ -73,7 +73,7 @@ def w_extract_safe(image_bytes: bytes, top_k: int) -> Extracted | BadImage:
     except BadImage as exc:
         return exc
     t0 = time.perf_counter()
-    cands = retrieve(_index(), feats.descriptors, top_k) if len(feats.descriptors) else []
+    cands = retrieve(_index(), feats.descriptors, top_k, method) if len(feats.descriptors) else []
     timings = dict(feats.timings_ms)
     timings["retrieval"] = (time.perf_counter() - t0) * 1e3
     return Extracted(feats, cands, timings, os.getpid())
@@ -94,13 +94,13 @@ def w_match_direct(desc_u8: np.ndarray, opts: MatchOptions) -> tuple[Matches, fl
 class MatcherPool:
     """A process pool whose workers all hold the same map version."""
 
-    def __init__(self, bundle_dir: str, workers: int, max_side: int, max_features: int):
+    def __init__(self, bundle_dir: str, workers: int, sift: dict):
         self.workers = workers
         self._ex = ProcessPoolExecutor(
             max_workers=workers,
             mp_context=mp.get_context("spawn"),
             initializer=_init,
-            initargs=(str(bundle_dir), max_side, max_features),
+            initargs=(str(bundle_dir), sift),
         )
         # Start every worker now (and fail now if the index cannot be loaded), so that the
         # first query does not pay for process start and index load. Each ping holds its

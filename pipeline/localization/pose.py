@@ -22,7 +22,9 @@ MIN_INLIERS_FOCAL = 100
 @dataclass(frozen=True)
 class PoseOptions:
     ransac_max_error_px: float = 6.0  # at the resized query's scale; scaled to the original
-    min_inliers: int = 40
+    # Measured on the rendered scenes: photos of an unmapped room reach 6-8 inliers at a
+    # ratio below 0.1; true poses of hard positives (novel views) 20+ at 0.3+.
+    min_inliers: int = 15
     min_inlier_ratio: float = 0.2
     # Pose sanity: the camera must stand inside the map's points' box grown by this (plan)
     # and within this of the height band of the map's own photos.

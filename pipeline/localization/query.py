@@ -119,9 +119,17 @@ class FeatureExtractor:
 
     pycolmap's extractor is not documented as thread-safe: one per thread."""
 
-    def __init__(self, max_side: int = DEFAULT_MAX_SIDE, max_features: int = DEFAULT_MAX_FEATURES):
+    def __init__(
+        self,
+        max_side: int = DEFAULT_MAX_SIDE,
+        max_features: int = DEFAULT_MAX_FEATURES,
+        first_octave: int = 0,
+        peak_threshold: float | None = None,
+    ):
         self.max_side = max_side
         self.max_features = max_features
+        self.first_octave = first_octave
+        self.peak_threshold = peak_threshold
         self._local = threading.local()
 
     def _extractor(self):
@@ -133,7 +141,9 @@ class FeatureExtractor:
             opts.sift.max_num_features = self.max_features
             # No upsampled first octave: it quadruples the cost for features finer than
             # the map's own, which were extracted from photos at least as large.
-            opts.sift.first_octave = 0
+            opts.sift.first_octave = self.first_octave
+            if self.peak_threshold is not None:
+                opts.sift.peak_threshold = self.peak_threshold
             ext = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
             self._local.ext = ext
         return ext

@@ -13,6 +13,7 @@ Layout written (the same as a bundle): `model/` (COLMAP binary, aligned), `datab
 from __future__ import annotations
 
 import csv
+import json
 import shutil
 import sys
 from dataclasses import dataclass
@@ -52,12 +53,15 @@ def build_reference_map(
     max_image_size: int = 1600,
     max_num_features: int = 8192,
     known_poses: dict[str, Pose] | None = None,
+    sequential_overlap: int = 0,
 ) -> RefMapReport:
     """Build (or reuse, when `model/` already exists) a reference map in `bundle_dir`.
 
     With `known_poses` (cam_from_world per image name) the points are triangulated from those
     poses instead of reconstructed incrementally: small sets with short baselines, like
-    virtual-gallery's, do not initialise an incremental reconstruction reliably."""
+    virtual-gallery's, do not initialise an incremental reconstruction reliably.
+    `sequential_overlap` > 0 matches each photo with that many following ones (capture
+    order) instead of every pair: the tests' fixture map, where time counts."""
     images_dir, bundle_dir = Path(images_dir), Path(bundle_dir)
     model_dir = bundle_dir / "model"
     if (model_dir / "images.bin").exists():
@@ -89,10 +93,16 @@ def build_reference_map(
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
-    pycolmap.match_exhaustive(db_path, device=pycolmap.Device.cpu)
+    if sequential_overlap > 0:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = sequential_overlap
+        pairing.loop_detection = False
+        pycolmap.match_sequential(db_path, pairing_options=pairing, device=pycolmap.Device.cpu)
+    else:
+        pycolmap.match_exhaustive(db_path, device=pycolmap.Device.cpu)
     if known_poses is not None:
         rec = _triangulate_known(db_path, images_dir, work / "tri", known_poses)
-        return _finish(rec, bundle_dir, model_dir, db_path, work, len(names), None, 0)
+        return _finish(rec, bundle_dir, model_dir, db_path, work, len(names), None, 0, metric=True)
     opts = pycolmap.IncrementalPipelineOptions()
     # One model is what a localisation map needs; a fragment would only be noise here.
     opts.multiple_models = False
@@ -153,6 +163,7 @@ def _finish(
     n_given: int,
     rmse: float | None,
     used: int,
+    metric: bool = False,
 ) -> RefMapReport:
     model_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp_model = bundle_dir / ".model.tmp"
@@ -160,7 +171,21 @@ def _finish(
     tmp_model.mkdir()
     rec.write_binary(str(tmp_model))
     shutil.move(str(db_path), bundle_dir / "database.db")
+    # The manifest and stats a bundle carries (docs/map_bundle.md), so that the reference
+    # map can be published to a store and read by `indoornav localize` like a real one.
+    stats = {
+        "photos_given": n_given,
+        "photos_registered": rec.num_reg_images(),
+        "points": rec.num_points3D(),
+        "fragments": 1,
+        "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
+        "metric": metric or used > 0,
+    }
+    (bundle_dir / "stats.json").write_text(json.dumps(stats, indent=1))
     tmp_model.rename(model_dir)
+    (bundle_dir / "manifest.json").write_text(
+        json.dumps({"schema": "indoornav-map/1", "built_by": "pipeline.localization.refmap"})
+    )
     shutil.rmtree(work, ignore_errors=True)
     print(
         f"refmap: {rec.num_reg_images()}/{n_given} registered, {rec.num_points3D()} points"

@@ -1,0 +1,200 @@
+"""Localisation against a real map of the small rendered scene (fixture loc_small_bundle),
+and against virtual-gallery when ../shared/datasets is present: found with the true pose,
+honest "not found" on negatives, concurrent queries, hot swap of the map version, no file
+written per query, bad photos, the `indoornav localize` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.geometry import Pose, rotation_error_deg
+from pipeline.localization.localizer import Localizer, LocalizerConfig
+from pipeline.localization.query import BadImage
+
+ROOT = Path(__file__).resolve().parents[1]
+GALLERY = ROOT.parent / "shared" / "datasets" / "virtual-gallery"
+ANSWER_KEYS = {"found", "position", "cam_from_world", "heading_deg", "inliers", "map_version",
+               "elapsed_ms"}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def queries(small_scene) -> list[dict]:
+    qs = json.loads((small_scene / "ground_truth" / "queries.json").read_text())
+    for q in qs:
+        q["bytes"] = (small_scene / "queries" / q["name"]).read_bytes()
+    return qs
+
+
+@pytest.fixture(scope="module")
+def loc(loc_small_bundle):
+    with Localizer(loc_small_bundle, "v1", LocalizerConfig(workers=2)) as lz:
+        yield lz
+
+
+def test_positives_found_with_true_pose_negatives_not_found(loc, queries):
+    found_pos, errors = 0, []
+    positives = [q for q in queries if q["positive"]]
+    for q in queries:
+        a = loc.localize(q["bytes"], q["name"])
+        assert a["map_version"] == "v1" and set(a["stages_ms"]) >= {"sift", "total"}
+        if not q["positive"]:
+            assert not a["found"], f"false positive on {q['name']} ({q['variant']})"
+            assert isinstance(a["reason"], str) and a["reason"]
+            continue
+        if not a["found"]:
+            continue
+        assert set(a) >= ANSWER_KEYS
+        found_pos += 1
+        est, gt = Pose.from_json(a["cam_from_world"]), Pose.from_json(q["cam_from_world"])
+        errors.append(float(np.linalg.norm(est.center - gt.center)))
+        assert np.allclose(a["position"], est.center, atol=1e-3)
+        assert rotation_error_deg(est.R, gt.R) < 1.0, q["name"]
+        assert abs((a["heading_deg"] - q["heading_deg"] + 180) % 360 - 180) < 1.0
+    # The small scene has 15 positives; the benchmark holds the 95% figure on the full one.
+    assert found_pos >= int(0.8 * len(positives)), f"{found_pos}/{len(positives)} found"
+    assert np.median(errors) < 0.03 and max(errors) < 0.25
+
+
+def test_bad_photo_is_a_clear_error_and_the_localizer_goes_on(loc, queries):
+    with pytest.raises(BadImage, match="not a readable"):
+        loc.localize(b"\xff\xd8\xff\xe0 truncated", "broken.jpg")
+    with pytest.raises(BadImage):
+        loc.localize(b"", "empty.jpg")
+    assert loc.localize(queries[0]["bytes"])["found"]
+
+
+def test_no_file_is_written_per_query(loc, loc_small_bundle, queries, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+    def snapshot():
+        return {str(p): p.stat().st_mtime_ns for p in loc_small_bundle.rglob("*") if p.is_file()}
+
+    before = snapshot()
+    for q in queries[:3]:
+        loc.localize(q["bytes"], q["name"])
+    assert snapshot() == before
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_concurrent_queries_survive_a_map_swap(loc_small_bundle, queries):
+    positives = [q for q in queries if q["variant"] in ("mapping", "lighting")]
+    answers: list[dict] = []
+    failures: list[BaseException] = []
+    lock = threading.Lock()
+
+    with Localizer(loc_small_bundle, "v1", LocalizerConfig(workers=2)) as lz:
+        old_pids = [pid for pid, _ in lz.worker_memory()]
+
+        def client(k: int) -> None:
+            try:
+                for j in range(4):
+                    a = lz.localize(positives[(k + j) % len(positives)]["bytes"])
+                    with lock:
+                        answers.append(a)
+            except BaseException as exc:  # any error is a dropped query
+                failures.append(exc)
+
+        threads = [threading.Thread(target=client, args=(k,)) for k in range(3)]
+        for t in threads:
+            t.start()
+        time.sleep(0.3)
+        lz.swap(loc_small_bundle, "v2")
+        for t in threads:
+            t.join(120)
+        assert not failures, failures
+        assert len(answers) == 12 and all(a["found"] for a in answers)
+        assert {a["map_version"] for a in answers} <= {"v1", "v2"}
+        after = lz.localize(positives[0]["bytes"])
+        assert after["found"] and after["map_version"] == "v2"
+        assert lz.map_version == "v2"
+        # The old version's workers stop once its last query is done.
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and any(_alive(p) for p in old_pids):
+            time.sleep(0.2)
+        assert not any(_alive(p) for p in old_pids)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is dead for our purpose.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def test_cli_localize_json(loc_small_bundle, small_scene, tmp_path):
+    from contracts.storage import LocalStore
+    from pipeline import mapbundle
+
+    home = tmp_path / "home"
+    version = mapbundle.publish(LocalStore(home), "small", loc_small_bundle)
+    corrupt = tmp_path / "corrupt.jpg"
+    corrupt.write_bytes(b"\xff\xd8\xff not a photo")
+    photos = [small_scene / "queries" / "q000_mapping.jpg", small_scene / "queries" / "q003_lighting.jpg",
+              small_scene / "queries" / "q017_blank.jpg", corrupt]  # fmt: skip
+    env = {**os.environ, "INDOORNAV_HOME": str(home), "INDOORNAV_STORE": "local"}
+    cmd = [sys.executable, "-m", "indoornav", "localize", "small", *map(str, photos), "--json",
+           "--spot", "--workers", "1"]  # fmt: skip
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    res = out["results"]
+    assert [r["image"] for r in res] == [x.name for x in photos]
+    assert res[0]["found"] and res[0]["map_version"] == version and set(res[0]) >= ANSWER_KEYS
+    assert res[1]["found"]
+    assert not res[2]["found"] and "texture" in res[2]["reason"]
+    assert not res[3]["found"] and res[3]["error"] and "unreadable" in res[3]["reason"]
+    assert "corrupt.jpg: skipped" in p.stderr
+    # q000 and q003 were not taken at one spot: the combination says so or keeps one.
+    assert "found" in out["combined"]
+
+    missing = subprocess.run(
+        [sys.executable, "-m", "indoornav", "localize", "nosuchmap", str(photos[0])],
+        env=env, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert missing.returncode == 2 and "no published version" in missing.stderr
+
+
+@pytest.mark.skipif(not GALLERY.exists(), reason="../shared/datasets/virtual-gallery absent")
+def test_virtual_gallery_queries_without_exif(tmp_path):
+    from pipeline.localization.kapture import MAPPING_ROOT, mapping_views, query_views
+    from pipeline.localization.refmap import build_reference_map
+
+    views = mapping_views(GALLERY)
+    model, _, _, params = views[0].intrinsics
+    bundle = tmp_path / "vg"
+    build_reference_map(
+        GALLERY / MAPPING_ROOT,
+        bundle,
+        image_names=[v.name for v in views],
+        camera_model=model,
+        camera_params=",".join(map(str, params)),
+        known_poses={v.name: v.pose for v in views},
+        max_image_size=1024,  # the map need not be fine here: this test is about focal
+        max_num_features=4096,
+    )
+    found = 0
+    with Localizer(bundle, "vg", LocalizerConfig(workers=2)) as lz:
+        for v in query_views(GALLERY):
+            a = lz.localize(v.path.read_bytes(), v.name)
+            assert a["diagnostics"]["focal_prior"] == "none"
+            if a["found"]:
+                found += 1
+                est = Pose.from_json(a["cam_from_world"])
+                assert np.linalg.norm(est.center - v.pose.center) < 0.1, v.name
+                # Focal lengths range 880..1760 px here: each one is estimated.
+                assert a["diagnostics"]["focal_px"] == pytest.approx(v.intrinsics[3][0], rel=0.03)
+    assert found >= 3
