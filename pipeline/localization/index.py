@@ -165,7 +165,11 @@ def build_index(
     model_dir = _find_model_dir(bundle)
     db_path = _find_database(bundle)
     npz = out / "index.npz"
-    if npz.exists() and npz.stat().st_mtime >= (model_dir / "images.bin").stat().st_mtime:
+    if (
+        npz.exists()
+        and npz.stat().st_mtime >= (model_dir / "images.bin").stat().st_mtime
+        and _schema(out) == INDEX_SCHEMA
+    ):
         return out
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(model_dir)
@@ -319,10 +323,18 @@ def build_index(
     return out
 
 
+def _schema(folder: Path) -> str | None:
+    try:
+        return json.loads((folder / "index.json").read_text()).get("schema")
+    except (OSError, ValueError):
+        return None
+
+
 def index_folder(bundle_dir: str | os.PathLike) -> Path:
-    """The index folder of a bundle, built first if the bundle has none."""
+    """The index folder of a bundle, built first if the bundle has none or has one of an
+    older schema (a bundle published before this version of the index)."""
     folder = Path(bundle_dir) / INDEX_DIR
-    if not (folder / "index.npz").exists():
+    if not (folder / "index.npz").exists() or _schema(folder) != INDEX_SCHEMA:
         build_index(bundle_dir)
     return folder
 

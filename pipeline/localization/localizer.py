@@ -24,13 +24,14 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.localization.index import index_folder
-from pipeline.localization.matching import Matches, MatchOptions, merge
+from pipeline.localization.matching import Matches, MatchOptions, merge, merge_top_two
 from pipeline.localization.pool import (
     Extracted,
     MatcherPool,
     w_extract_safe,
     w_match,
     w_match_direct,
+    w_match_union,
 )
 from pipeline.localization.pose import PoseOptions, best_pose, camera_hypotheses, sanity_reason
 from pipeline.localization.query import DEFAULT_MAX_FEATURES, DEFAULT_MAX_SIDE, BadImage
@@ -44,6 +45,11 @@ class LocalizerConfig:
     # Candidates: top-k photos by "vocab" (bag of words), "vlad" or "both"; or "direct":
     # match against every 3D point, no candidates.
     retrieval: str = "vlad"
+    # "points": the query against the candidates' 3D points, each once (its mean
+    # descriptor), split over the workers; "images": against each candidate photo's own
+    # keypoints, photos split over the workers (neighbouring photos share most points,
+    # so this compares the same points several times).
+    matching: str = "points"
     max_side: int = DEFAULT_MAX_SIDE
     max_features: int = DEFAULT_MAX_FEATURES
     first_octave: int = 0
@@ -200,9 +206,20 @@ class Localizer:
             cands = [i for i, _ in ex.candidates]
             diag["candidates"] = [st.names[i] for i in cands]
             n = max(1, min(st.pool.workers, len(cands)))
-            chunks = [cands[j::n] for j in range(n)]
-            futs = [st.pool.submit(w_match, feats.descriptors, c, cfg.match) for c in chunks if c]
-            parts = [f.result() for f in futs]
+            if cfg.matching == "points":
+                futs = [
+                    st.pool.submit(w_match_union, feats.descriptors, cands, j, n) for j in range(n)
+                ]
+                tops = [f.result() for f in futs]
+                parts = [
+                    (merge_top_two([t for t, _ in tops], cfg.match), max(ms for _, ms in tops))
+                ]
+            else:
+                chunks = [cands[j::n] for j in range(n)]
+                futs = [
+                    st.pool.submit(w_match, feats.descriptors, c, cfg.match) for c in chunks if c
+                ]
+                parts = [f.result() for f in futs]
         t_m1 = time.perf_counter()
         matches: Matches = merge([p for p, _ in parts])
         stages["match"] = max((ms for _, ms in parts), default=0.0)

@@ -99,6 +99,69 @@ def match_images(
     return Matches(np.concatenate(qs), np.concatenate(ps), np.concatenate(ds), per_image)
 
 
+@dataclass
+class TopTwo:
+    """Per query descriptor, its best and second-best similarity within a set of map points,
+    the best point, and whether that point's own best query is this descriptor (mutual)."""
+
+    s1: np.ndarray  # (n,) float32, -2 where the set was empty
+    s2: np.ndarray
+    best: np.ndarray  # (n,) int64 point index
+    mutual: np.ndarray  # (n,) bool
+
+
+def candidate_points(index: MapIndex, images: list[int]) -> np.ndarray:
+    """The 3D points seen in the candidate photos, each once (sorted)."""
+    if not images:
+        return np.zeros(0, np.int64)
+    return np.unique(np.concatenate([index.point_idx[index.image_slice(i)] for i in images]))
+
+
+def top_two(index: MapIndex, desc_u8: np.ndarray, points: np.ndarray) -> TopTwo:
+    """Compare the query with the mean descriptors of `points`."""
+    n = len(desc_u8)
+    if len(points) == 0 or n == 0:
+        neg = np.full(n, -2.0, np.float32)
+        return TopTwo(neg, neg.copy(), np.zeros(n, np.int64), np.zeros(n, bool))
+    q = to_unit(desc_u8)
+    d = index.point_desc[points].astype(np.float32)
+    d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+    sim = q @ d.T
+    rows = np.arange(n)
+    first = np.argmax(sim, axis=1)
+    s1 = sim[rows, first]
+    best_q = np.argmax(sim, axis=0)
+    if sim.shape[1] > 1:
+        sim[rows, first] = -2.0
+        s2 = np.max(sim, axis=1)
+    else:
+        s2 = np.full(n, -2.0, np.float32)
+    return TopTwo(s1, s2, points[first].astype(np.int64), best_q[first] == rows)
+
+
+def merge_top_two(parts: list[TopTwo], opts: MatchOptions) -> Matches:
+    """Combine the top-two of disjoint point sets (one per worker) exactly, then apply the
+    ratio test, the distance limit and the mutual check."""
+    s1 = np.stack([p.s1 for p in parts])  # (parts, n)
+    s2 = np.stack([p.s2 for p in parts])
+    win = np.argmax(s1, axis=0)
+    cols = np.arange(s1.shape[1])
+    b1 = s1[win, cols]
+    # Second best overall: the winner's own second, or the best of any other part.
+    others = s1.copy()
+    others[win, cols] = -2.0
+    b2 = np.maximum(s2[win, cols], others.max(axis=0))
+    best = np.stack([p.best for p in parts])[win, cols]
+    mutual = np.stack([p.mutual for p in parts])[win, cols]
+    d1 = np.arccos(np.clip(b1, -1.0, 1.0))
+    d2 = np.arccos(np.clip(b2, -1.0, 1.0))
+    ok = (b1 > -2.0) & (d1 < opts.max_distance) & (d1 < opts.max_ratio * d2)
+    if opts.cross_check:
+        ok &= mutual
+    qi = np.nonzero(ok)[0]
+    return Matches(qi.astype(np.int64), best[ok], d1[ok].astype(np.float32), {})
+
+
 def match_points(
     index: MapIndex, desc_u8: np.ndarray, opts: MatchOptions, block: int = 20000
 ) -> Matches:

@@ -21,9 +21,12 @@ from pipeline.localization.index import MapIndex, load_index
 from pipeline.localization.matching import (
     Matches,
     MatchOptions,
+    TopTwo,
+    candidate_points,
     match_images,
     match_points,
     retrieve,
+    top_two,
 )
 from pipeline.localization.query import BadImage, FeatureExtractor, QueryFeatures
 
@@ -83,6 +86,16 @@ def w_match(desc_u8: np.ndarray, images: list[int], opts: MatchOptions) -> tuple
     t0 = time.perf_counter()
     m = match_images(_index(), desc_u8, images, opts)
     return m, (time.perf_counter() - t0) * 1e3
+
+
+def w_match_union(
+    desc_u8: np.ndarray, images: list[int], part: int, parts: int
+) -> tuple[TopTwo, float]:
+    """This worker's share (every `parts`-th point) of the candidates' points."""
+    t0 = time.perf_counter()
+    pts = candidate_points(_index(), images)[part::parts]
+    tt = top_two(_index(), desc_u8, pts)
+    return tt, (time.perf_counter() - t0) * 1e3
 
 
 def w_match_direct(desc_u8: np.ndarray, opts: MatchOptions) -> tuple[Matches, float]:
