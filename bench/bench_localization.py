@@ -144,6 +144,29 @@ def reference_bundle(scene: Path) -> Path:
     return out
 
 
+def mapping_bundle(scene: Path) -> Path:
+    """The mapping step's own build of the scene (default options, with its GCPs), made
+    once and kept in data/refmaps/<scene>-build."""
+    out = ROOT / "data" / "refmaps" / f"{scene.name}-build"
+    if not (out / "manifest.json").exists():
+        from pipeline import parallel
+        from pipeline.mapping import build_map
+
+        info = parallel.init()
+        try:
+            t0 = time.perf_counter()
+            s = build_map(scene / "images", out, gcp=scene / "ground_truth" / "gcp.csv")
+            print(
+                f"built {out}: {s.photos_registered}/{s.photos_given} photos, "
+                f"{s.fragments} fragment(s) in {time.perf_counter() - t0:.0f} s",
+                file=sys.stderr,
+            )
+        finally:
+            if info.started_here:
+                parallel.shutdown()
+    return out
+
+
 def gallery(root: Path, config: LocalizerConfig) -> dict:
     from pipeline.localization.kapture import mapping_views, query_views
 
@@ -207,7 +230,12 @@ def main() -> int:
     ap.add_argument("--sizes", default="75,150,300", help="map sizes (photos) for scaling")
     ap.add_argument("--gallery", default=str(ROOT.parent / "shared/datasets/virtual-gallery"))
     ap.add_argument("--clients", type=int, default=4)
-    ap.add_argument("--no-direct", action="store_true", help="skip the direct-matching run")
+    ap.add_argument("--no-alternatives", action="store_true", help="skip the other designs")
+    ap.add_argument(
+        "--refmap",
+        action="store_true",
+        help="without --bundle: a plain pycolmap map instead of the mapping step's",
+    )
     ap.add_argument("--out", default=str(ROOT / "bench/results/localization.json"))
     args = ap.parse_args()
 
@@ -236,7 +264,10 @@ def main() -> int:
     with Localizer(bundle, "bench", config) as loc:
         result["load_s"] = r(time.perf_counter() - t0, 2)
         main_res = evaluate(loc, queries)
-        print_table(f"{scene.name}: vocabulary retrieval, top-{config.top_k}", main_res)
+        print_table(
+            f"{scene.name}: {config.retrieval} retrieval, top-{config.top_k}, {config.matching} matching",
+            main_res,
+        )
         result["main"] = main_res
         mem = loc.worker_memory()
         result["worker_rss_mb"] = [r(rss / 2**20, 1) for _, rss in mem]
@@ -248,15 +279,26 @@ def main() -> int:
         result["concurrent"] = conc
         print(f"concurrent: {conc}")
 
-    if not args.no_direct:
-        with Localizer(bundle, "bench", replace(config, retrieval="direct")) as loc:
+    # Alternatives, chosen against by these figures: retrieval by bag of words, matching
+    # per candidate photo, direct matching against every 3D point (no retrieval).
+    alternatives = {
+        "retrieval_vocab": replace(config, retrieval="vocab"),
+        "matching_images": replace(config, matching="images"),
+        "direct": replace(config, retrieval="direct"),
+    }
+    result["alternatives"] = {}
+    for label, cfg in alternatives.items():
+        if args.no_alternatives:
+            break
+        with Localizer(bundle, "bench", cfg) as loc:
             d = evaluate(loc, queries)
         d.pop("rows")
-        result["direct"] = d
+        result["alternatives"][label] = d
         print(
-            f"\n== direct 2D-3D matching: success {d['success_ratio']}, FP "
-            f"{d['false_positive_ratio']}, latency p50 {d['latency_ms']['p50']} "
-            f"p95 {d['latency_ms']['p95']}, match median {d['stages_median_ms'].get('match')}"
+            f"\n== {label}: success {d['success_ratio']}, FP {d['false_positive_ratio']}, "
+            f"pos err median {d['pos_err_m']['median']} p95 {d['pos_err_m']['p95']}, "
+            f"latency p50 {d['latency_ms']['p50']} p95 {d['latency_ms']['p95']}, "
+            f"match median {d['stages_median_ms'].get('match')} ms"
         )
 
     # Scaling: indexes over the first N photos (capture order) of the same model.
