@@ -123,6 +123,19 @@ def test_pose_without_exif_estimates_another_phones_focal_length():
     assert np.linalg.norm(res.pose.center - truth.center) < 0.05
 
 
+def test_exif_prior_of_another_phone_is_refined():
+    uv, xyz, truth = _scene_points(450.0)
+    map_cams = [{"model": "SIMPLE_RADIAL", "width": 800, "height": 600,
+                 "params": [628.0, 400.0, 300.0, 0.0]}]  # fmt: skip
+    # EXIF says 28 mm -> 467 px: 4% off the true 450, and not the mapping phone.
+    hyps = camera_hypotheses(FocalPrior(467.0, "exif_35mm"), 800, 600, map_cams)
+    assert [h.source for h in hyps] == ["exif", "exif_refined"]
+    res, _ = best_pose(uv, xyz, hyps, PoseOptions(), 1.0, 800, 600)
+    assert res.focal_source == "exif_refined"
+    assert res.focal_px == pytest.approx(450.0, rel=0.02)
+    assert np.linalg.norm(res.pose.center - truth.center) < 0.05
+
+
 def test_implausible_focal_estimate_is_rejected():
     uv, xyz, _ = _scene_points(120.0, outliers=0.0)  # a 146 degree field of view
     hyps = camera_hypotheses(FocalPrior(None, "none"), 800, 600, [])

@@ -17,6 +17,7 @@ from pipeline.localization.query import FocalPrior, focal_plausible
 SAME_CAMERA_TOLERANCE = 0.05
 # Inliers a focal-length estimate must rest on before it is trusted over the map's camera.
 MIN_INLIERS_FOCAL = 100
+EXIF_REFINE_RANGE = 0.25
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,8 @@ class CameraHypothesis:
     camera: pycolmap.Camera
     estimate_focal: bool
     source: str  # "map", "exif", "estimated"
+    # For an estimate that refines an EXIF prior: how far it may move from it.
+    prior_focal: float | None = None
 
 
 @dataclass
@@ -76,7 +79,15 @@ def camera_hypotheses(
         cam = pycolmap.Camera.create_from_model_name(
             1, "SIMPLE_RADIAL", prior.focal_px, width, height
         )
-        return [CameraHypothesis(cam, False, "exif")]
+        # Another phone: EXIF's 35 mm equivalent is rounded to a millimetre (a few percent),
+        # so the focal length is also refined, within EXIF_REFINE_RANGE of the prior.
+        refine = pycolmap.Camera.create_from_model_name(
+            1, "SIMPLE_RADIAL", prior.focal_px, width, height
+        )
+        return [
+            CameraHypothesis(cam, False, "exif"),
+            CameraHypothesis(refine, True, "exif_refined", prior_focal=prior.focal_px),
+        ]
     # No EXIF: the map's own camera (same phone is the common case) and an estimate.
     hyps = [CameraHypothesis(c, False, "map") for c in scaled]
     guess = pycolmap.Camera.create_from_model_name(
@@ -151,7 +162,10 @@ def best_pose(
         if r is None:
             continue
         if h.estimate_focal:
-            if focal_plausible(r.focal_px, width, height):
+            near_prior = h.prior_focal is None or (
+                abs(r.focal_px / h.prior_focal - 1.0) <= EXIF_REFINE_RANGE
+            )
+            if focal_plausible(r.focal_px, width, height) and near_prior:
                 estimated = r
             else:
                 implausible = True
