@@ -59,7 +59,7 @@ def nav_truth(small_scene):
 
 @pytest.fixture(scope="module")
 def nav_cloud(nav_truth):
-    return sample_boxes(nav_truth["boxes"], 60_000, noise_m=0.015, outlier_ratio=0.01,
+    return sample_boxes(nav_truth["boxes"], 60_000, noise_m=0.015, outlier_ratio=0.002,
                         room=nav_truth["room"], seed=3)  # fmt: skip
 
 

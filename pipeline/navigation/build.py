@@ -53,17 +53,31 @@ class NavigationParams:
     # Points seen by fewer photos are too often wrong to shape obstacles.
     min_track_length: int = 3
     max_reprojection_error_px: float = 4.0
+    min_triangulation_deg: float = 3.0
 
 
 def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction."""
-    pts = [
-        pt.xyz
-        for pt in rec.points3D.values()
-        if pt.track.length() >= p.min_track_length and pt.error <= p.max_reprojection_error_px
-    ]
-    cams = [im.projection_center() for im in rec.images.values() if im.has_pose]
-    return np.array(pts).reshape(-1, 3), np.array(cams).reshape(-1, 3)
+    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction.
+
+    Only points seen by `min_track_length` photos, within `max_reprojection_error_px`,
+    and triangulated from rays at least `min_triangulation_deg` apart: photos taken while
+    turning on the spot share a centre, and what they alone triangulate has no reliable
+    depth (such points float in the aisles and block routes)."""
+    centers = {iid: im.projection_center() for iid, im in rec.images.items() if im.has_pose}
+    cos_max = np.cos(np.radians(p.min_triangulation_deg))
+    pts = []
+    for pt in rec.points3D.values():
+        if pt.track.length() < p.min_track_length or pt.error > p.max_reprojection_error_px:
+            continue
+        C = np.array([centers[e.image_id] for e in pt.track.elements if e.image_id in centers])
+        if len(C) < 2:
+            continue
+        u = pt.xyz - C
+        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
+        if float((u @ u.T).min()) > cos_max:
+            continue
+        pts.append(pt.xyz)
+    return np.array(pts).reshape(-1, 3), np.array(list(centers.values())).reshape(-1, 3)
 
 
 def build_navigation(

@@ -52,22 +52,32 @@ class FloorplanParams:
     # Obstacles higher than this above the floor do not block a walking person (m); points
     # above it are kept only for the room outline.
     max_obstacle_height_m: float = 2.4
-    # Statistical outlier removal (open3d): neighbours and standard-deviation ratio. Mild:
-    # the map's points already passed track-length and reprojection checks, and a strict
-    # ratio removes the sparse points of table tops and chairs (measured on the small
-    # scene's reconstruction: walkable precision 0.957 at 2.5 -> 0.961 at 4).
+    # Statistical outlier removal (open3d): neighbours and standard-deviation ratio; off by
+    # default: it judges a point against the cloud's mean density, so it removes the few
+    # points a photo map has on a table top or a chair (the small scene's reconstruction
+    # has 18 on its 1.1 m^2 table, 0.3-0.9 m apart). The map's points already passed
+    # track-length and reprojection checks; isolated ones go by the radius test below.
     outlier_neighbors: int = 16
-    outlier_std_ratio: float = 4.0
+    outlier_std_ratio: float | None = None
+    # Radius outlier removal: a point needs this many others within the radius (3D, m).
+    outlier_min_neighbors: int = 1
+    outlier_radius_m: float = 0.5
     # Sparse points between obstacles (mismatched features, floating noise) would chain
     # obstacles together through the 0.5 m gap: a point needs this many others within
     # `density_radius_m` in plan to count.
-    density_radius_m: float = 0.15
-    min_neighbors: int = 2
+    density_radius_m: float = 0.5
+    min_neighbors: int = 1
     # Plan grid for clustering (m): points are binned first so that a dense cloud does not
     # produce millions of neighbour pairs.
     grid_m: float = 0.05
     # Two cells closer than this belong to one obstacle (m); the study used 0.5 m.
     cluster_gap_m: float = 0.5
+    # Inside a dense cluster (median of at least `trim_dense` points within 0.2 m), points
+    # with fewer than `trim_min` others within `trim_radius_m` are strays and do not shape
+    # its outline.
+    trim_dense: int = 10
+    trim_radius_m: float = 0.35
+    trim_min: int = 3
     # Smaller clusters are noise.
     min_points: int = 10
     # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull). A photo
@@ -146,15 +156,25 @@ class Floorplan:
 
 
 def _remove_outliers(points: np.ndarray, p: FloorplanParams) -> np.ndarray:
-    """Mask of inliers by open3d's statistical outlier removal."""
+    """Mask of inliers: open3d's radius outlier removal (isolated points), then, when
+    `outlier_std_ratio` is set, its statistical outlier removal."""
     import open3d as o3d  # heavy import: only the build side needs it
 
-    if len(points) <= p.outlier_neighbors:
-        return np.ones(len(points), bool)
+    mask = np.ones(len(points), bool)
+    if len(points) <= max(p.outlier_neighbors, p.outlier_min_neighbors + 1):
+        return mask
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    _, idx = pc.remove_statistical_outlier(p.outlier_neighbors, p.outlier_std_ratio)
-    mask = np.zeros(len(points), bool)
+    # open3d counts the point itself among its neighbours.
+    _, idx = pc.remove_radius_outlier(p.outlier_min_neighbors + 1, p.outlier_radius_m)
+    mask[:] = False
     mask[np.asarray(idx, dtype=int)] = True
+    if p.outlier_std_ratio is not None:
+        kept = np.flatnonzero(mask)
+        _, idx2 = pc.select_by_index(kept.tolist()).remove_statistical_outlier(
+            p.outlier_neighbors, p.outlier_std_ratio
+        )
+        mask[:] = False
+        mask[kept[np.asarray(idx2, dtype=int)]] = True
     return mask
 
 
@@ -342,7 +362,15 @@ def build_floorplan(
         for c in range(n_comp):
             if pts_per[c] < p.min_points:
                 continue
-            cell_pts = centres[label == c]
+            members = cxz[point_label == c]
+            # A stray point (a wrong match) joined to a dense cluster would stretch its hull
+            # into the aisle: in a dense cluster, points with fewer than `trim_min` others
+            # within `trim_radius_m` go. A sparse cluster (a table top) keeps all.
+            tree = cKDTree(members)
+            if np.median(tree.query_ball_point(members, 0.2, return_length=True)) >= p.trim_dense:
+                near = tree.query_ball_point(members, p.trim_radius_m, return_length=True)
+                members = members[near > p.trim_min]
+            cell_pts, _, _ = _grid_cells(members, p.grid_m)
             hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
             # Half a cell plus the margin: cells are centres of p.grid_m squares.
             poly = _as_polygon(hull.buffer(p.grid_m / 2 + p.obstacle_margin_m, quad_segs=2))
