@@ -9,6 +9,10 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+# pycolmap's logging installs C signal handlers that abort the process on SIGTERM; imported
+# here, before uvicorn installs its own, a SIGTERM still shuts the service down gracefully
+# (and the localiser's matcher processes with it).
+import pycolmap  # noqa: F401
 from fastapi import FastAPI
 from fastapi.responses import RedirectResponse
 

@@ -148,3 +148,20 @@ def test_redelivered_job_is_not_redone(api, svc_stack, svc_built_map):
     assert job["state"] == "succeeded"
     assert job["result"]["version"] == svc_built_map["result"]["version"]
     assert [v["version"] for v in api.get(f"/v1/maps/{MAP}").json()["versions"]] == before
+
+
+def test_grow_adds_a_photo_set(api, svc_stack, svc_built_map, small_scene):
+    """A later photo set grows the current version into a new one."""
+    before = api.get(f"/v1/maps/{MAP}").json()
+    qs = _queries(small_scene, "mapping")
+    photos = [(q["name"], (small_scene / "queries" / q["name"]).read_bytes()) for q in qs]
+    r = svc_stack.upload(MAP, photos, mode="grow")
+    assert r.status_code == 202, r.text
+    job = svc_stack.wait_job(r.json()["job_id"], timeout=600)
+    assert job["state"] == "succeeded", f"{job['error']}\n{svc_stack.tail('worker')}"
+    assert job["result"]["summary"]["grown_from"] == before["current_version"]
+    after = api.get(f"/v1/maps/{MAP}").json()
+    assert int(after["current_version"]) > int(before["current_version"])
+    assert after["stats"]["photos_given"] == before["stats"]["photos_given"] + len(photos)
+    assert after["stats"]["photos_registered"] > before["stats"]["photos_registered"]
+    assert after["photos_uploaded"] == before["photos_uploaded"] + len(photos)

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+# pycolmap's logging installs C signal handlers that abort on SIGTERM; imported before
+# Celery installs its own, a SIGTERM is still Celery's warm shutdown.
+import pycolmap  # noqa: F401
+
 from contracts.queue import make_celery
 from contracts.settings import get_settings
 from workers import tasks

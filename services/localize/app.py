@@ -59,7 +59,12 @@ class Localizers:
 
     def close(self) -> None:
         for loc in self._by_map.values():
+            state = getattr(loc, "_state", None)
             loc.close()
+            # close() retires the matcher pool on a daemon thread; at shutdown wait for it,
+            # or the matcher processes outlive the service.
+            if state is not None:
+                state.pool.shutdown()
         self._by_map.clear()
 
 
