@@ -110,7 +110,7 @@ def test_cli_route_and_export(loc_small_bundle, small_scene, tmp_path):
     assert (tmp_path / "m.obj").read_text().count("\nf ") > 10
     # Bad input: a clear message and a non-zero exit code.
     res = subprocess.run(
-        [*cli, "route", "lib", "--from", "-30,0,-30", "--to", to],
+        [*cli, "route", "lib", "--from=-30,0,-30", "--to", to],
         env=env, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert res.returncode == 2 and "walkable floor" in res.stderr

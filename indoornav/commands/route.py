@@ -3,7 +3,8 @@
 Plans a route on the map's current version (or --version), as `/route` answers it. An end
 given as a photo file is localised first (its position; for --from also its heading).
 With --out DIR it also writes the instruction images (`instruction_NN.jpg`) and the
-minimap (`minimap.png`).
+minimap (`minimap.png`). A position with a negative first coordinate needs the `=` form:
+`--from=-1.5,0,2`.
 """
 
 from __future__ import annotations
@@ -65,6 +66,22 @@ def _end(text: str, bundle: Path, version: str, what: str):
             )
         return list(ans["position"]), ans.get("heading_deg")
     return text, None  # a POI id
+
+
+def _operator_pois(map_id: str) -> list[dict]:
+    """The operator's POIs of the map (stored beside its versions, maps/{id}/pois.json)."""
+    from contracts.settings import get_settings
+    from contracts.storage import NotFound, open_store
+
+    try:
+        raw = open_store(get_settings()).get_bytes(f"maps/{map_id}/pois.json")
+    except NotFound:
+        return []
+    try:
+        return [p for p in json.loads(raw) if isinstance(p, dict) and "id" in p and "position" in p]
+    except ValueError:
+        print(f"route: {map_id}: operator POIs are unreadable; ignored", file=sys.stderr)
+        return []
 
 
 def _photo_source(map_id: str, photos_dir: str | None):
@@ -131,7 +148,7 @@ def _route(args) -> int:
     if args.heading is not None:
         heading = args.heading
     try:
-        r = nav.route(start, goal, heading_deg=heading)
+        r = nav.route(start, goal, heading_deg=heading, pois=_operator_pois(args.map_id))
     except RouteError as exc:
         raise UserError(str(exc)) from None
     answer = nav.route_answer(r)

@@ -53,16 +53,17 @@ class NavigationParams:
     # Points seen by fewer photos are too often wrong to shape obstacles.
     min_track_length: int = 3
     max_reprojection_error_px: float = 4.0
-    min_triangulation_deg: float = 3.0
+    min_triangulation_deg: float = 0.0
 
 
 def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.ndarray]:
     """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction.
 
     Only points seen by `min_track_length` photos, within `max_reprojection_error_px`,
-    and triangulated from rays at least `min_triangulation_deg` apart: photos taken while
-    turning on the spot share a centre, and what they alone triangulate has no reliable
-    depth (such points float in the aisles and block routes)."""
+    and (when `min_triangulation_deg` > 0) triangulated from rays at least that far apart.
+    The angle test is off by default: on the small scene's reconstruction 3 degrees
+    removed real chair points and let a route through a chair, while the strays it was
+    meant for came from well-spread photos (they are trimmed in the floor plan)."""
     centers = {iid: im.projection_center() for iid, im in rec.images.items() if im.has_pose}
     cos_max = np.cos(np.radians(p.min_triangulation_deg))
     pts = []

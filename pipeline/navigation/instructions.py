@@ -70,7 +70,7 @@ def action_of(turn: float) -> str:
 
 
 _PHRASE = {
-    "straight": "Go straight",
+    "straight": "Continue straight",
     "slight_left": "Bear slightly left",
     "slight_right": "Bear slightly right",
     "left": "Turn left",
@@ -144,23 +144,23 @@ def make_instructions(
     d0, h0 = direction_after(0)
     if heading_deg is None:
         action, turn = "start", 0.0
-        text = f"Start walking and go {dist0:.1f} m."
+        text = f"Walk {dist0:.1f} m along the arrow."
     else:
         h = math.radians(heading_deg)
         turn = signed_turn_deg((math.cos(h), math.sin(h)), d0)
         action = action_of(turn)
-        phrase = "Walk ahead" if action == "straight" else _PHRASE[action]
-        text = f"{phrase} and walk {dist0:.1f} m."
+        if action == "straight":
+            text = f"Walk straight ahead for {dist0:.1f} m."
+        else:
+            text = f"{_PHRASE[action]} and walk {dist0:.1f} m."
     out.append(Instruction(action, text, dist0, xyz(0), turn, h0, 0))
     for n, (k, turn) in enumerate(turns):
         dist = float(along[stops[n + 2]] - along[k])
         _, h = direction_after(k)
         action = action_of(turn)
-        out.append(
-            Instruction(
-                action, f"{_PHRASE[action]} and walk {dist:.1f} m.", dist, xyz(k), turn, h, k
-            )
-        )
+        # Turning points are bends of at least SLIGHT_DEG, so never "straight" here.
+        text = f"{_PHRASE[action]} and walk {dist:.1f} m."
+        out.append(Instruction(action, text, dist, xyz(k), turn, h, k))
     last = len(pts) - 1
     if partial:
         text = "The destination cannot be reached from here: this is the nearest point."

@@ -128,22 +128,27 @@ class Navigation:
         return path
 
     # ---- routes ----------------------------------------------------------------------------
-    def resolve(self, where, what: str) -> tuple[list[float], str | None]:
-        """A position [x, y, z] or a POI id -> (position, name)."""
+    def resolve(
+        self, where, what: str, pois: list[dict] | None = None
+    ) -> tuple[list[float], str | None]:
+        """A position [x, y, z] or a POI id -> (position, name). `pois` (e.g. the
+        operator's) override the map's POIs of the same id."""
         if isinstance(where, str):
-            for p in self._pois:
+            for p in [*(pois or []), *self._pois]:
                 if p["id"] == where:
-                    return list(p["position"]), p["name"]
-            known = ", ".join(p["id"] for p in self._pois) or "none"
+                    return list(p["position"]), p.get("name", where)
+            known = ", ".join(sorted({p["id"] for p in [*(pois or []), *self._pois]})) or "none"
             raise RouteError(f"{what}: no POI {where!r} in this map (known: {known})")
         pos = [float(v) for v in where]
         if len(pos) != 3 or not all(math.isfinite(v) for v in pos):
             raise RouteError(f"{what}: a position is [x, y, z] in metres")
         return pos, None
 
-    def route(self, start, goal, heading_deg: float | None = None) -> NavRoute:
-        s, _ = self.resolve(start, "from")
-        g, name = self.resolve(goal, "to")
+    def route(
+        self, start, goal, heading_deg: float | None = None, pois: list[dict] | None = None
+    ) -> NavRoute:
+        s, _ = self.resolve(start, "from", pois)
+        g, name = self.resolve(goal, "to", pois)
         if heading_deg is not None and not math.isfinite(heading_deg):
             raise RouteError("heading_deg must be a finite number of degrees")
         r = self.router.route(s, g)
