@@ -13,8 +13,8 @@ wall time is reported too). Then:
   photos (every variant, cycled) until `--queries` answers; latency is the HTTP round trip
   seen by the client; the server's own `elapsed_ms` is reported beside it;
 - route: 300 routes between the scene's route cases (routes.json ends, both directions)
-  on an idle machine, then routes sent back to back while a build job of the small scene
-  runs through the same worker, until it finishes (at most 3000). `elapsed_ms` is the
+  on an idle machine, then routes sent 20 a second while a build job of the small scene
+  runs through the same worker, until it finishes (at most 6000). `elapsed_ms` is the
   route query inside the service; the round trip adds HTTP and JSON.
 Percentiles are nearest-rank. Every figure is one run on a 2-core machine that other
 work shared at the time.
@@ -165,10 +165,14 @@ def route_cases(scene: Path) -> list[tuple[list[float], list[float]]]:
     return out
 
 
-def send_routes(client, map_id, cases, stop, limit) -> tuple[list[float], list[float], int]:
+def send_routes(
+    client, map_id, cases, stop, limit, interval_s: float = 0.0
+) -> tuple[list[float], list[float], int]:
     lat, server, refused = [], [], 0
     i = 0
     while i < limit and not stop():
+        if interval_s:
+            time.sleep(interval_s)
         a, b = cases[i % len(cases)]
         t0 = time.perf_counter()
         r = client.post(
@@ -274,7 +278,10 @@ def main() -> int:
         w = threading.Thread(target=watch)
         w.start()
         t0 = time.perf_counter()
-        lat, server, refused = send_routes(client, map_id, cases, lambda: state["done"], 3000)
+        # Paced (20 a second), so the samples spread over every stage of the build.
+        lat, server, refused = send_routes(
+            client, map_id, cases, lambda: state["done"], 6000, interval_s=0.05
+        )
         busy_s = time.perf_counter() - t0
         w.join()
         results["route_during_build"] = {
