@@ -134,3 +134,17 @@ def test_mobile_page_localises_and_guides(browser, svc_stack, svc_built_map, sma
     assert "arrived" in page.inner_text("#steps").lower()
     page.screenshot(path=ARTIFACTS / "mobile_route.png", full_page=True)
     page.close()
+
+
+def test_dashboard_shows_why_a_job_failed(browser, svc_stack):
+    r = svc_stack.upload("broken", [("0001.jpg", b"\xff\xd8\xff not a photo")])
+    assert r.status_code == 202, r.text
+    job_id = r.json()["job_id"]
+    page = browser.new_page(viewport={"width": 1280, "height": 700})
+    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}")
+    page.wait_for_selector("[data-state='failed']", timeout=120_000)
+    page.wait_for_selector("#error")
+    assert "no readable photo" in page.inner_text("#error")
+    assert "skipped 0001.jpg" in page.inner_text("#log")
+    page.screenshot(path=ARTIFACTS / "dashboard_job_failed.png", full_page=True)
+    page.close()

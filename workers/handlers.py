@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from contracts.queue import JobRecords
 from contracts.schemas import BuildJobMessage, NavigationJobMessage
@@ -88,6 +88,8 @@ def check_photo(data: bytes) -> str | None:
             im.load()
             if im.width < 16 or im.height < 16:
                 return f"too small ({im.width}x{im.height})"
+    except UnidentifiedImageError:
+        return "not an image (unknown format)"
     except Exception as exc:
         return f"not a readable image ({type(exc).__name__}: {exc})"
     return None
