@@ -8,13 +8,15 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
 - features: feature budget / image size trade-off on the first 75 photos;
 - scaling: default build of the first 75, 150, 300 photos (capture order) and of all;
 - pairs: on the first 150 photos, windowed only / windowed + retrieval / exhaustive;
+- mapper: the global mapper on the first 150 photos (compare with pairs' default row);
 - grow: build the first half of the photos, grow with the second half, beside the full
   build's time;
 - robust: the first 150 photos + a truncated JPEG + a photo of another place;
 - datasets: tum-fr3-office (its published intrinsics) and virtual-gallery (12 mapping
   photos; camera centres against its ground truth after a similarity alignment).
 Subsets take the first N photos of the scene in capture order, with the scene's GCPs that
-fall inside them (at least 3 are needed; the scene has one every few metres of the walk).
+fall inside them when there are at least 4, else 6 photos spread evenly over the subset with
+their true camera centres as GCPs (the scene has one GCP every ~50 photos).
 Every figure is one run on a 2-core machine that other work shared at the time.
 """
 
@@ -40,6 +42,7 @@ from pipeline import mapbundle, parallel  # noqa: E402
 from pipeline.mapping import BuildOptions, build_map, grow_map  # noqa: E402
 from pipeline.mapping.database import CameraSpec  # noqa: E402
 from pipeline.mapping.georef import camera_centres, umeyama  # noqa: E402
+from pipeline.mapping.mapper import MapperKind  # noqa: E402
 from pipeline.mapping.pairs import PairMode  # noqa: E402
 
 DATASETS = ROOT.parent / "shared" / "datasets"
@@ -69,9 +72,17 @@ def subset(scene: Path, n: int | None, work: Path, extra: dict[str, Path] | None
     names = {p.name for p in photos}
     lines = (scene / "ground_truth" / "gcp.csv").read_text().splitlines()
     keep = [lines[0]] + [ln for ln in lines[1:] if ln.split(",")[0] in names]
+    if len(keep) < 5:
+        # fewer than 4 of the scene's GCPs fall inside a short prefix: take 6 photos
+        # spread over it with their true camera centres (which is what a GCP measures)
+        truth = truth_of(scene)
+        pick = [photos[int(k)].name for k in np.linspace(0, len(photos) - 1, 6)]
+        keep = [lines[0]] + [
+            f"{m},{truth[m][0]:.4f},{truth[m][1]:.4f},{truth[m][2]:.4f}" for m in pick
+        ]
     gcp = work / f"gcp-{n or 'all'}.csv"
     gcp.write_text("\n".join(keep) + "\n")
-    return d, (gcp if len(keep) >= 4 else None), len(photos)
+    return d, gcp, len(photos)
 
 
 def centre_errors(bundle_dir: str, truth: dict[str, np.ndarray], align: bool = False) -> dict:
@@ -169,14 +180,19 @@ def part_features(scene, work, truth):
 def part_scaling(scene, work, truth, sizes):
     rows = []
     for n in sizes:
-        d, gcp, k = subset(scene, n, work)
+        d, gcp, k = subset(scene, n or None, work)
         rows.append(run(d, work / "b", gcp, BuildOptions(), truth, label=f"first {k}"))
     return rows
 
 
-def part_pairs(scene, work, truth, n=150):
+def part_pairs(scene, work, truth, n=150, default_row=None):
+    """`default_row`: the scaling part's build of the same photos with the default
+    (windowed + retrieval) pairs, reused instead of built again."""
     rows = []
     for mode in (PairMode.WINDOWED, PairMode.WINDOWED_RETRIEVAL, PairMode.EXHAUSTIVE):
+        if mode == PairMode.WINDOWED_RETRIEVAL and default_row is not None:
+            rows.append({**default_row, "label": f"{mode.value} ({default_row['photos']})"})
+            continue
         d, gcp, k = subset(scene, n, work)
         o = replace(
             BuildOptions(localization_index=False), pairs=replace(BuildOptions().pairs, mode=mode)
@@ -185,7 +201,17 @@ def part_pairs(scene, work, truth, n=150):
     return rows
 
 
-def part_grow(scene, work, truth):
+def part_mapper(scene, work, truth, n=150):
+    """Global mapping against the default incremental one, same pairs."""
+    d, gcp, k = subset(scene, n, work)
+    o = replace(
+        BuildOptions(localization_index=False),
+        mapper=replace(BuildOptions().mapper, kind=MapperKind.GLOBAL),
+    )
+    return [run(d, work / "b", gcp, o, truth, label=f"global mapper ({k})")]
+
+
+def part_grow(scene, work, truth, rebuild_row=None):
     photos = sorted((scene / "images").iterdir())
     half = len(photos) // 2
     d1, gcp1, _ = subset(scene, half, work)
@@ -212,6 +238,8 @@ def part_grow(scene, work, truth):
         "wall_s": r(wall, 1),
         "centre_error": centre_errors(s.bundle_dir, truth),
     }
+    if rebuild_row is not None:  # the scaling part's build of all photos
+        return {"base": base, "grow": grown, "rebuild": {**rebuild_row, "label": "rebuild (all)"}}
     full_dir, gcp_all, _ = subset(scene, None, work)
     full = run(
         full_dir, work / "full", gcp_all, BuildOptions(), truth, label=f"rebuild ({len(photos)})"
@@ -264,7 +292,7 @@ def main() -> int:
     )
     ap.add_argument("--scene", default=str(ROOT / "data" / "scenes" / "full-1"))
     ap.add_argument("--parts", default="features,scaling,pairs,grow,robust,datasets")
-    ap.add_argument("--sizes", default="75,150,300")
+    ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args()
     scene = Path(args.scene)
@@ -290,10 +318,15 @@ def main() -> int:
                 results["scaling"] = part_scaling(scene, work, truth, sizes)
                 print(table(results["scaling"], MAIN_COLS))
             elif part == "pairs":
-                results["pairs"] = part_pairs(scene, work, truth)
+                same = [x for x in results.get("scaling", []) if x["photos"] == 150]
+                results["pairs"] = part_pairs(scene, work, truth, default_row=(same or [None])[0])
                 print(table(results["pairs"], MAIN_COLS))
+            elif part == "mapper":
+                results["mapper"] = part_mapper(scene, work, truth)
+                print(table(results["mapper"], MAIN_COLS))
             elif part == "grow":
-                g = part_grow(scene, work, truth)
+                every = [x for x in results.get("scaling", []) if x["photos"] == len(truth)]
+                g = part_grow(scene, work, truth, rebuild_row=(every or [None])[0])
                 results["grow"] = g
                 print(table([g["base"], g["grow"], g["rebuild"]], MAIN_COLS))
             elif part == "robust":

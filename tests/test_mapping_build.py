@@ -106,6 +106,12 @@ def test_build_reports_the_corrupt_and_the_unrelated_photo(half_map):
     states = {p["name"]: p["state"] for p in b.photos}
     assert states["0010b.jpg"] == "failed" and states["0000.jpg"] == "registered"
     assert len(b.retrieval().names) == HALF
+    try:
+        import pipeline.localization.index  # noqa: F401
+    except ImportError:
+        pass
+    else:  # the localisation index is part of the bundle once that module exists
+        assert (b.index_dir / "index.npz").is_file()
 
 
 def test_gcp_alignment_rejects_the_bad_control_point(half_map, small_scene):
