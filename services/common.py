@@ -23,7 +23,7 @@ from fastapi import Depends, HTTPException
 from contracts.queue import JobQueue, JobRecords, LocalizationStatsRecorder, redis_client
 from contracts.schemas import check_map_id
 from contracts.settings import Settings, get_settings
-from contracts.storage import NotFound, ObjectStore, open_store
+from contracts.storage import ObjectStore, open_store
 
 T = TypeVar("T")
 
@@ -165,12 +165,3 @@ MapIdDep = Annotated[str, Depends(valid_map_id)]
 def map_exists(store: ObjectStore, map_id: str) -> bool:
     prefix = f"maps/{map_id}/"
     return next(iter(store.list(prefix)), None) is not None
-
-
-def read_json_object(store: ObjectStore, key: str, default: T) -> T | Any:
-    import json
-
-    try:
-        return json.loads(store.get_bytes(key))
-    except NotFound:
-        return default
