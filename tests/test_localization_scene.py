@@ -198,3 +198,13 @@ def test_virtual_gallery_queries_without_exif(tmp_path):
                 # Focal lengths range 880..1760 px here: each one is estimated.
                 assert a["diagnostics"]["focal_px"] == pytest.approx(v.intrinsics[3][0], rel=0.03)
     assert found >= 3
+
+
+def test_a_killed_worker_does_not_take_the_map_down(loc, queries):
+    import signal
+
+    pid = loc.worker_memory()[0][0]
+    os.kill(pid, signal.SIGKILL)
+    a = loc.localize(queries[0]["bytes"], queries[0]["name"])
+    assert a["found"]
+    assert pid not in [p for p, _ in loc.worker_memory()]

@@ -18,6 +18,7 @@ import json
 import os
 import threading
 import time
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,7 +27,6 @@ import numpy as np
 from pipeline.localization.index import index_folder
 from pipeline.localization.matching import Matches, MatchOptions, merge, merge_top_two
 from pipeline.localization.pool import (
-    Extracted,
     MatcherPool,
     w_extract_safe,
     w_match,
@@ -83,15 +83,25 @@ class _MapState:
         self.names: list[str] = meta["names"]
         self.meta = meta
         workers = config.workers or os.cpu_count() or 1
+        self._workers = workers
+        self._pool_lock = threading.Lock()
         sift = {
             "max_side": config.max_side,
             "max_features": config.max_features,
             "first_octave": config.first_octave,
             "peak_threshold": config.peak_threshold,
         }
+        self._sift = sift
         self.pool = MatcherPool(str(bundle_dir), workers, sift)
         self._active = 0
         self._cv = threading.Condition()
+
+    def replace_broken_pool(self, broken: MatcherPool) -> None:
+        """A worker died (killed, out of memory): start a new pool, once per breakage."""
+        with self._pool_lock:
+            if self.pool is broken:
+                broken.shutdown()
+                self.pool = MatcherPool(str(self.bundle_dir), self._workers, self._sift)
 
     def acquire(self) -> None:
         with self._cv:
@@ -165,11 +175,19 @@ class Localizer:
             st = self._state
             st.acquire()
         try:
-            return self._localize(st, image_bytes, name)
+            pool = st.pool
+            try:
+                return self._localize(st, pool, image_bytes, name)
+            except BrokenProcessPool:
+                # One retry on a fresh pool: a dead worker must not take the map down.
+                st.replace_broken_pool(pool)
+                return self._localize(st, st.pool, image_bytes, name)
         finally:
             st.release()
 
-    def _localize(self, st: _MapState, image_bytes: bytes, name: str | None) -> dict:
+    def _localize(
+        self, st: _MapState, pool: MatcherPool, image_bytes: bytes, name: str | None
+    ) -> dict:
         t0 = time.perf_counter()
         cfg = self.config
         stages: dict[str, float] = {}
@@ -184,10 +202,9 @@ class Localizer:
             return out
 
         method = cfg.retrieval if cfg.retrieval != "direct" else "vocab"
-        ex = st.pool.submit(w_extract_safe, image_bytes, cfg.top_k, method).result()
+        ex = pool.submit(w_extract_safe, image_bytes, cfg.top_k, method).result()
         if isinstance(ex, BadImage):
             raise ex
-        assert isinstance(ex, Extracted)
         t_ex = time.perf_counter()
         stages.update(ex.timings_ms)
         inner = sum(ex.timings_ms.values())
@@ -201,14 +218,14 @@ class Localizer:
         # Matching, fanned out over the workers.
         t_m0 = time.perf_counter()
         if cfg.retrieval == "direct":
-            parts = [st.pool.submit(w_match_direct, feats.descriptors, cfg.match).result()]
+            parts = [pool.submit(w_match_direct, feats.descriptors, cfg.match).result()]
         else:
             cands = [i for i, _ in ex.candidates]
             diag["candidates"] = [st.names[i] for i in cands]
-            n = max(1, min(st.pool.workers, len(cands)))
+            n = max(1, min(pool.workers, len(cands)))
             if cfg.matching == "points":
                 futs = [
-                    st.pool.submit(w_match_union, feats.descriptors, cands, j, n) for j in range(n)
+                    pool.submit(w_match_union, feats.descriptors, cands, j, n) for j in range(n)
                 ]
                 tops = [f.result() for f in futs]
                 parts = [
@@ -216,9 +233,7 @@ class Localizer:
                 ]
             else:
                 chunks = [cands[j::n] for j in range(n)]
-                futs = [
-                    st.pool.submit(w_match, feats.descriptors, c, cfg.match) for c in chunks if c
-                ]
+                futs = [pool.submit(w_match, feats.descriptors, c, cfg.match) for c in chunks if c]
                 parts = [f.result() for f in futs]
         t_m1 = time.perf_counter()
         matches: Matches = merge([p for p, _ in parts])
