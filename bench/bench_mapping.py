@@ -121,6 +121,7 @@ def run(photos, out: Path, gcp=None, options=None, truth=None, align=False, labe
         "reproj_px": s.mean_reprojection_error_px,
         "metric": s.metric,
         "timings_s": s.timings_s,
+        "cpu_s": s.cpu_s,
         "wall_s": r(wall, 1),
         "failures": s.failures,
     }
@@ -160,6 +161,7 @@ MAIN_COLS = [
     ("map s", "timings_s.mapping"),
     ("merge s", "timings_s.merging"),
     ("total s", "timings_s.total"),
+    ("cpu s", "cpu_s.total"),
     ("err med m", "centre_error.median_m"),
     ("err p95 m", "centre_error.p95_m"),
 ]
@@ -235,6 +237,7 @@ def part_grow(scene, work, truth, rebuild_row=None):
         "fragments": s.fragments,
         "pairs_matched": s.pairs_matched,
         "timings_s": s.timings_s,
+        "cpu_s": s.cpu_s,
         "wall_s": r(wall, 1),
         "centre_error": centre_errors(s.bundle_dir, truth),
     }

@@ -101,6 +101,24 @@ def num_chunks_for(n_items: int, min_chunk: int, per_cpu: int = 3) -> int:
     return max(1, min(cpus * per_cpu, math.ceil(n_items / max(1, min_chunk))))
 
 
+# CPU seconds spent by tasks of map_chunks in this process's lifetime (all workers). With
+# the driver's own CPU time it gives a stage's CPU cost, which, unlike wall time, does not
+# depend on what else the machine runs.
+_task_cpu_s = 0.0
+
+
+def task_cpu_seconds() -> float:
+    return _task_cpu_s
+
+
+def _run_timed(fn: Callable[..., list[R]], chunk: Any, **kwargs: Any) -> tuple:
+    import time
+
+    t0 = time.process_time()
+    out = fn(chunk, **kwargs)
+    return out, time.process_time() - t0
+
+
 def map_chunks(
     fn: Callable[..., list[R]],
     chunks: Sequence[Any],
@@ -112,11 +130,13 @@ def map_chunks(
     lists in chunk order. `shared` values are put in the object store once and handed to
     every task by reference. `progress(n)` is called with the weight of each finished chunk
     (default: its length)."""
+    global _task_cpu_s
     ray = _ray()
     init()
     refs = {k: ray.put(v) for k, v in (shared or {}).items()}
-    remote = ray.remote(num_cpus=1, max_retries=2)(fn)
-    futures = [remote.remote(chunk, **refs) for chunk in chunks]
+    remote = ray.remote(num_cpus=1, max_retries=2)(_run_timed)
+    # refs passed as top-level arguments are resolved by Ray before the task runs
+    futures = [remote.remote(fn, chunk, **refs) for chunk in chunks]
     if progress is not None:
         weight_of = {
             f.hex(): (weights[i] if weights is not None else len(chunks[i]))
@@ -129,6 +149,7 @@ def map_chunks(
                 progress(weight_of[f.hex()])
     results = ray.get(futures)
     out: list[R] = []
-    for r in results:
+    for r, cpu in results:
         out.extend(r)
+        _task_cpu_s += cpu
     return out

@@ -74,6 +74,7 @@ class BuildSummary:
     pairs_matched: int
     pairs_verified: int
     warnings: list[str] = field(default_factory=list)
+    cpu_s: dict[str, float] = field(default_factory=dict)  # CPU seconds per stage
     registered_new: int | None = None  # grow only: photos of the new set registered
 
     @property
@@ -99,8 +100,12 @@ def _jsonable(o):
 
 
 class Timer:
+    """Wall time per stage, and CPU time (the driver's, all threads, plus its Ray tasks'):
+    wall time depends on what else the machine runs, CPU time much less."""
+
     def __init__(self, progress: ProgressFn | None):
         self.timings: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self.progress = progress
 
     @contextmanager
@@ -108,10 +113,13 @@ class Timer:
         if self.progress:
             self.progress(name, 0, 0)
         t0 = time.perf_counter()
+        c0 = time.process_time() + parallel.task_cpu_seconds()
         try:
             yield
         finally:
             self.timings[name] = round(self.timings.get(name, 0.0) + time.perf_counter() - t0, 3)
+            c = time.process_time() + parallel.task_cpu_seconds() - c0
+            self.cpu[name] = round(self.cpu.get(name, 0.0) + c, 3)
 
     def counter(self, name: str, total: int) -> Callable[[int], None]:
         done = [0]
@@ -230,7 +238,7 @@ def refine_cameras_json(cams: list[dict], rec) -> list[dict]:
     return cams
 
 
-def add_localization_index(bundle_dir: Path, warnings: list[str]) -> float | None:
+def add_localization_index(bundle_dir: Path, warnings: list[str]) -> None:
     """Build the localisation helper's retrieval index into the bundle, if that module
     exists in this checkout; the bundle is complete without it (localisation builds it
     itself), so its absence is only noted."""
@@ -238,10 +246,8 @@ def add_localization_index(bundle_dir: Path, warnings: list[str]) -> float | Non
         from pipeline.localization import index as loc_index  # type: ignore[import-not-found]
     except ImportError:
         warnings.append("pipeline.localization.index not available: no localisation index")
-        return None
-    t0 = time.perf_counter()
+        return
     loc_index.build_index(bundle_dir)
-    return round(time.perf_counter() - t0, 3)
 
 
 def finish_bundle(
@@ -301,14 +307,15 @@ def finish_bundle(
         }
         (tmp_dir / mapbundle.STATS).write_text(json.dumps(stats, indent=2))
     if options.localization_index:
-        t = add_localization_index(tmp_dir, warnings)
-        if t is not None:
-            timer.timings["localization_index"] = t
+        with timer.stage("localization_index"):
+            add_localization_index(tmp_dir, warnings)
     timer.timings["total"] = round(sum(v for k, v in timer.timings.items() if k != "total"), 3)
+    timer.cpu["total"] = round(sum(v for k, v in timer.cpu.items() if k != "total"), 3)
     report.update(
         {
             "kind": kind,
             "timings_s": timer.timings,
+            "cpu_s": timer.cpu,
             "georeferencing": georef.to_json(),
             "pairs_matched": pairs_matched,
             "pairs_verified": pairs_verified,
@@ -338,6 +345,7 @@ def finish_bundle(
         metric=georef.metric,
         failures=all_failures,
         timings_s=dict(timer.timings),
+        cpu_s=dict(timer.cpu),
         pairs_matched=pairs_matched,
         pairs_verified=pairs_verified,
         warnings=warnings,
