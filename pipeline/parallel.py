@@ -111,12 +111,39 @@ def task_cpu_seconds() -> float:
     return _task_cpu_s
 
 
+# Where tasks ran, for whoever asked (`track_nodes`): on a cluster this is how a build
+# proves its work was spread over the nodes, and how an operator sees a node sitting idle.
+_trackers: list[dict[str, dict[str, int]]] = []
+
+
+@contextlib.contextmanager
+def track_nodes() -> Iterator[dict[str, dict[str, int]]]:
+    """Count the tasks of `map_chunks` finished inside this block, per task function and
+    per Ray node: `{"extract_chunk": {"<node id>": 3, ...}, ...}`. The dict fills as tasks
+    finish; `node_names` maps the ids to names."""
+    counts: dict[str, dict[str, int]] = {}
+    _trackers.append(counts)
+    try:
+        yield counts
+    finally:
+        _trackers.remove(counts)
+
+
+def node_names() -> dict[str, str]:
+    """Alive Ray nodes: node id -> node name (the node's IP unless set otherwise)."""
+    ray = _ray()
+    if not ray.is_initialized():
+        return {}
+    return {n["NodeID"]: n.get("NodeName", "") for n in ray.nodes() if n.get("Alive")}
+
+
 def _run_timed(fn: Callable[..., list[R]], chunk: Any, **kwargs: Any) -> tuple:
     import time
 
     t0 = time.process_time()
     out = fn(chunk, **kwargs)
-    return out, time.process_time() - t0
+    node = _ray().get_runtime_context().get_node_id()
+    return out, time.process_time() - t0, node
 
 
 def map_chunks(
@@ -149,7 +176,11 @@ def map_chunks(
                 progress(weight_of[f.hex()])
     results = ray.get(futures)
     out: list[R] = []
-    for r, cpu in results:
+    name = getattr(fn, "__name__", "task")
+    for r, cpu, node in results:
         out.extend(r)
         _task_cpu_s += cpu
+        for counts in _trackers:
+            per_node = counts.setdefault(name, {})
+            per_node[node] = per_node.get(node, 0) + 1
     return out

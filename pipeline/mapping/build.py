@@ -462,7 +462,7 @@ def build_map(
     warnings: list[str] = []
     db = None
     try:
-        with parallel.session() as ray_info:
+        with parallel.session() as ray_info, parallel.track_nodes() as tasks_by_node:
             with timer.stage("features"):
                 ext = extract_features(
                     items, options.features, progress=timer.counter("features", len(items))
@@ -539,7 +539,13 @@ def build_map(
                 {"name": n, "state": "failed" if n in failed else "extracted"} for n, _ in items
             ]
             report = {
-                "ray": {"address": ray_info.address or "local", "cpus": ray_info.num_cpus},
+                "ray": {
+                    "address": ray_info.address or "local",
+                    "cpus": ray_info.num_cpus,
+                    # tasks per function and node: shows the work spread over a cluster
+                    "tasks_by_node": tasks_by_node,
+                    "nodes": parallel.node_names(),
+                },
                 "photos_given": len(items),
                 "features_per_photo_median": int(np.median([len(f.keypoints) for f in features])),
                 "fragments_first_pass": fragments_first,
