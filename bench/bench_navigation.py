@@ -58,6 +58,10 @@ from pipeline.navigation.synthetic import sample_boxes  # noqa: E402
 from pipeline.navigation.views import Views, views_from_reconstruction  # noqa: E402
 
 
+def rel(p: Path) -> str:
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
 def pct(v, q):
     return float(np.percentile(v, q)) if len(v) else None
 
@@ -270,11 +274,11 @@ def main() -> int:
     for i in range(len(nr.instructions)):
         p = out_dir / f"{case['id']}_instruction_{i:02d}.jpg"
         p.write_bytes(nav.instruction_image(nr, i, photos))
-        written.append(str(p.relative_to(ROOT)))
+        written.append(rel(p))
     (out_dir / f"{case['id']}_minimap.png").write_bytes(nav.minimap(nr))
 
     result = {
-        "scene": str(scene.relative_to(ROOT)) if scene.is_relative_to(ROOT) else str(scene),
+        "scene": rel(scene.resolve()),
         "model": str(model),
         "machine": {
             "cpus": os.cpu_count(),
@@ -304,7 +308,7 @@ def main() -> int:
         "pictures": {
             "route": case["id"],
             "instructions": written,
-            "minimap": str((out_dir / f"{case['id']}_minimap.png").relative_to(ROOT)),
+            "minimap": rel(out_dir / f"{case['id']}_minimap.png"),
         },  # fmt: skip
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -60,7 +60,7 @@ class FloorplanParams:
     outlier_neighbors: int = 16
     outlier_std_ratio: float | None = None
     # Radius outlier removal: a point needs this many others within the radius (3D, m).
-    outlier_min_neighbors: int = 1
+    outlier_min_neighbors: int = 2
     outlier_radius_m: float = 0.5
     # Sparse points between obstacles (mismatched features, floating noise) would chain
     # obstacles together through the 0.5 m gap: a point needs this many others within
@@ -155,26 +155,35 @@ class Floorplan:
         }
 
 
-def _remove_outliers(points: np.ndarray, p: FloorplanParams) -> np.ndarray:
-    """Mask of inliers: open3d's radius outlier removal (isolated points), then, when
-    `outlier_std_ratio` is set, its statistical outlier removal."""
-    import open3d as o3d  # heavy import: only the build side needs it
+def _kth_neighbor_distance(tree: cKDTree, pts: np.ndarray, k: int) -> np.ndarray:
+    """Distance from each point to its k-th nearest other point (inf when there are fewer).
 
+    "At least k others within r" is "k-th distance <= r": a k-NN query costs the same at
+    any density, where counting neighbours in a radius grows with it (a dense photo map
+    has thousands of points within 0.5 m of a bookcase face)."""
+    if k <= 0:
+        return np.zeros(len(pts))
+    d, _ = tree.query(pts, k=k + 1)
+    return np.asarray(d).reshape(len(pts), -1)[:, k]
+
+
+def _remove_outliers(points: np.ndarray, p: FloorplanParams) -> np.ndarray:
+    """Mask of inliers: isolated points out (fewer than `outlier_min_neighbors` others
+    within `outlier_radius_m`, scipy k-d tree), then, when `outlier_std_ratio` is set,
+    open3d's statistical outlier removal."""
     mask = np.ones(len(points), bool)
     if len(points) <= max(p.outlier_neighbors, p.outlier_min_neighbors + 1):
         return mask
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    # open3d counts the point itself among its neighbours.
-    _, idx = pc.remove_radius_outlier(p.outlier_min_neighbors + 1, p.outlier_radius_m)
-    mask[:] = False
-    mask[np.asarray(idx, dtype=int)] = True
+    kth = _kth_neighbor_distance(cKDTree(points), points, p.outlier_min_neighbors)
+    mask &= kth <= p.outlier_radius_m
     if p.outlier_std_ratio is not None:
+        import open3d as o3d  # heavy import: only the build side needs it
+
         kept = np.flatnonzero(mask)
-        _, idx2 = pc.select_by_index(kept.tolist()).remove_statistical_outlier(
-            p.outlier_neighbors, p.outlier_std_ratio
-        )
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[kept].astype(np.float64)))
+        _, idx = pc.remove_statistical_outlier(p.outlier_neighbors, p.outlier_std_ratio)
         mask[:] = False
-        mask[kept[np.asarray(idx2, dtype=int)]] = True
+        mask[kept[np.asarray(idx, dtype=int)]] = True
     return mask
 
 
@@ -343,9 +352,7 @@ def build_floorplan(
     room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
     stats["wall_inset_m"] = round(wall_depth, 3)
 
-    dense = (
-        cKDTree(cxz).query_ball_point(cxz, p.density_radius_m, return_length=True) > p.min_neighbors
-    )
+    dense = _kth_neighbor_distance(cKDTree(cxz), cxz, p.min_neighbors) <= p.density_radius_m
     stats["sparse_removed"] = int((~dense).sum())
     cxz, cy = cxz[dense], cy[dense]
 
@@ -367,9 +374,10 @@ def build_floorplan(
             # into the aisle: in a dense cluster, points with fewer than `trim_min` others
             # within `trim_radius_m` go. A sparse cluster (a table top) keeps all.
             tree = cKDTree(members)
-            if np.median(tree.query_ball_point(members, 0.2, return_length=True)) >= p.trim_dense:
-                near = tree.query_ball_point(members, p.trim_radius_m, return_length=True)
-                members = members[near > p.trim_min]
+            if np.median(_kth_neighbor_distance(tree, members, p.trim_dense - 1)) <= 0.2:
+                members = members[
+                    _kth_neighbor_distance(tree, members, p.trim_min) <= p.trim_radius_m
+                ]
             cell_pts, _, _ = _grid_cells(members, p.grid_m)
             hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
             # Half a cell plus the margin: cells are centres of p.grid_m squares.
