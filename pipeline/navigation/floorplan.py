@@ -93,6 +93,8 @@ class FloorplanParams:
     # map are sampled only where they have texture (posters, shelves), so the outline must
     # bridge plain stretches; shorter edges would carve into the room between them.
     room_hull_edge_m: float = 2.5
+    # Plan cell of the room outline's input (m): it only needs the outer walls.
+    room_grid_m: float = 0.2
     # A hull edge inside the outline's minimum rotated rectangle with map points along
     # less than this share of its length is a bridge over a plain wall, not a wall.
     room_wall_support: float = 0.5
@@ -161,8 +163,10 @@ def _kth_neighbor_distance(tree: cKDTree, pts: np.ndarray, k: int) -> np.ndarray
     "At least k others within r" is "k-th distance <= r": a k-NN query costs the same at
     any density, where counting neighbours in a radius grows with it (a dense photo map
     has thousands of points within 0.5 m of a bookcase face)."""
-    if k <= 0:
+    if k <= 0 or len(pts) == 0:
         return np.zeros(len(pts))
+    if tree.n <= k:
+        return np.full(len(pts), np.inf)
     d, _ = tree.query(pts, k=k + 1)
     return np.asarray(d).reshape(len(pts), -1)[:, k]
 
@@ -232,8 +236,8 @@ def _room_outline(cells: np.ndarray, p: FloorplanParams) -> Polygon:
         inner = piece.boundary.difference(rect.exterior.buffer(0.05))
         if inner.is_empty or inner.length <= 0:
             continue
-        samples = np.array(
-            [inner.interpolate(d).coords[0] for d in np.arange(0.0, inner.length, 0.1)]
+        samples = shapely.get_coordinates(
+            shapely.line_interpolate_point(inner, np.arange(0.0, inner.length, 0.1))
         )
         supported = tree.query_ball_point(samples, 0.2, return_length=True) > 0
         if supported.mean() < p.room_wall_support:
@@ -330,7 +334,7 @@ def build_floorplan(
     # follows them. Cells with a single point are dropped: stray points outside the room.
     if (not_ceiling & ~floor).sum() < 100:
         raise FloorplanError("almost every point is floor or ceiling: no walls or furniture")
-    cells, _, counts = _grid_cells(xz, 2 * p.grid_m)
+    cells, _, counts = _grid_cells(xz, p.room_grid_m)
     near = cKDTree(cells).query_ball_point(cells, 0.3, return_length=True)
     room_cells = np.vstack([cells[(counts >= 2) | (near >= 2)], cam_xz])
     room = _room_outline(room_cells, p)
