@@ -107,20 +107,19 @@ def route_cases(nav: Navigation, cases: list[dict], obstacles) -> list[dict]:
 
 
 def latency(router: Router, pairs: np.ndarray, repeat: int = 1) -> dict:
+    """Wall time per query, and the query's own CPU time (thread_time): the machine is
+    shared, and a query preempted by another process shows in the wall time only."""
     for a, b in pairs[:20]:
         router.route(a, b)  # warm
-    ms = []
+    ms, cpu = [], []
     for _ in range(repeat):
         for a, b in pairs:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             router.route(a, b)
+            cpu.append((time.thread_time() - c) * 1e3)
             ms.append((time.perf_counter() - t) * 1e3)
-    return {
-        "n": len(ms),
-        "p50_ms": rnd(pct(ms, 50)),
-        "p99_ms": rnd(pct(ms, 99)),
-        "max_ms": rnd(max(ms)),
-    }
+    return {"n": len(ms), "p50_ms": rnd(pct(ms, 50)), "p99_ms": rnd(pct(ms, 99)), "max_ms": rnd(max(ms)),
+            "cpu_p50_ms": rnd(pct(cpu, 50)), "cpu_p99_ms": rnd(pct(cpu, 99))}  # fmt: skip
 
 
 def random_pairs(free, n: int, seed: int = 0) -> np.ndarray:
@@ -325,10 +324,11 @@ def main() -> int:
     print(f"  mean length / optimal                 {r['mean_ratio']:.4f}  <= 1.01")
     print(f"  crossing a true obstacle (-0.05 m)    {r['crossing']}       0")
     print(f"  partial                               {r['partial']}")
-    print("\nroute query latency (ms)        p50      p99      max")
+    print("\nroute query latency (ms)        p50      p99      max   cpu p50  cpu p99")
     for m, d in lat.items():
         for k, v in d.items():
-            print(f"  {m:10s} {k:14s} {v['p50_ms']:7.3f}  {v['p99_ms']:7.3f}  {v['max_ms']:7.3f}")
+            print(f"  {m:10s} {k:14s} {v['p50_ms']:7.3f}  {v['p99_ms']:7.3f}  {v['max_ms']:7.3f}"
+                  f"  {v['cpu_p50_ms']:7.3f}  {v['cpu_p99_ms']:7.3f}")  # fmt: skip
     print(
         f"  Navigation.route (with instructions) p50 {result['navigation_route_ms']['p50']:.3f}  p99 {result['navigation_route_ms']['p99']:.3f}"
     )

@@ -216,27 +216,33 @@ class PhotoChooser:
             shapely.prepare(g)
 
     # ---- the share of what matters that a photo shows -------------------------------------
-    def visible_mask(self, i: int, world: np.ndarray) -> np.ndarray:
-        """Which world points photo i shows: in the frame, in front, not behind an obstacle."""
-        cam = self.views.camera(i)
-        pc = world @ self.views.R[i].T + self.views.t[i]
-        uv, ok = cam.img_from_cam(pc)
-        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-        if not self.obstacles or not ok.any():
-            return ok
+    def hidden_mask(self, i: int, world: np.ndarray) -> np.ndarray:
+        """Which world points an obstacle hides from photo i's camera centre."""
+        hidden = np.zeros(len(world), bool)
+        if not self.obstacles or len(world) == 0:
+            return hidden
         c = self.centers[i]
         s = np.linspace(0.05, 0.95, 12)[:, None, None]
         # Sight lines from the camera to each point, sampled; a sample inside an obstacle's
         # footprint and below its top is hidden by it.
         ray = c[None, None, :] + s * (world[None, :, :] - c[None, None, :])
         flat = ray.reshape(-1, 3)
-        hidden = np.zeros(len(flat), bool)
+        inside = np.zeros(len(flat), bool)
         for g, h in self.obstacles:
             low = flat[:, 1] < h
             if low.any():
-                hidden[low] |= shapely.contains_xy(g, flat[low, 0], flat[low, 2])
-        hidden = hidden.reshape(len(s), len(world)).any(axis=0)
-        return ok & ~hidden
+                inside[low] |= shapely.contains_xy(g, flat[low, 0], flat[low, 2])
+        return inside.reshape(len(s), len(world)).any(axis=0)
+
+    def visible_mask(self, i: int, world: np.ndarray) -> np.ndarray:
+        """Which world points photo i shows: in the frame, in front, not behind an obstacle."""
+        cam = self.views.camera(i)
+        pc = world @ self.views.R[i].T + self.views.t[i]
+        uv, ok = cam.img_from_cam(pc)
+        ok &= (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        if not ok.any():
+            return ok
+        return ok & ~self.hidden_mask(i, world)
 
     def shown(self, i: int, plan_path: np.ndarray, k: int) -> float:
         """What photo i shows of instruction k's way: the share of the path from the turning

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,11 +102,18 @@ class Camera:
 
 
 def project_polyline(
-    camera: Camera, R: np.ndarray, t: np.ndarray, world: np.ndarray, step_m: float = 0.05
+    camera: Camera,
+    R: np.ndarray,
+    t: np.ndarray,
+    world: np.ndarray,
+    step_m: float = 0.05,
+    hidden: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> list[np.ndarray]:
     """The world polyline (N, 3) as pixel polylines: sampled every `step_m`, cut where a
-    sample is behind the camera, outside the distortion's valid range, or far outside the
-    frame (drawing far off-frame coordinates is pointless and can overflow)."""
+    sample is behind the camera, outside the distortion's valid range, far outside the
+    frame (drawing far off-frame coordinates is pointless and can overflow), or hidden
+    (`hidden(samples) -> mask`, e.g. behind a bookcase: drawn over it, the path would
+    seem to climb the bookcase)."""
     world = np.asarray(world, float).reshape(-1, 3)
     samples = [world[:1]]
     for a, b in zip(world[:-1], world[1:], strict=True):
@@ -115,6 +123,8 @@ def project_polyline(
     pts = np.vstack(samples)
     cam = pts @ np.asarray(R, float).T + np.asarray(t, float)
     uv, ok = camera.img_from_cam(cam)
+    if hidden is not None:
+        ok &= ~hidden(pts)
     margin = max(camera.width, camera.height)
     ok &= (uv[:, 0] > -margin) & (uv[:, 0] < camera.width + margin)
     ok &= (uv[:, 1] > -margin) & (uv[:, 1] < camera.height + margin)
@@ -146,6 +156,7 @@ def draw_path(
     world_path: np.ndarray,
     color=(255, 196, 0),
     spacing_px: float = 70.0,
+    hidden: Callable[[np.ndarray], np.ndarray] | None = None,
 ):
     """Draw the world path on a PIL image (modified in place) as a line with arrow heads
     every `spacing_px` pixels and at its end. Returns the number of pixel samples drawn."""
@@ -157,7 +168,7 @@ def draw_path(
     width = max(3, int(round(image.width / 120)))
     head = 5.0 * width
     drawn = 0
-    for run in project_polyline(camera, R, t, world_path):
+    for run in project_polyline(camera, R, t, world_path, hidden=hidden):
         # COLMAP pixel (0.5, 0.5) is the centre of PIL's pixel (0, 0).
         px = (run - 0.5) * [sx, sy]
         draw.line([tuple(p) for p in px], fill=(0, 0, 0), width=width + 4, joint="curve")

@@ -205,7 +205,8 @@ class Navigation:
         if len(world) == 1:
             # Arrival: mark the spot with a short arrow pointing down onto it.
             world = np.array([world[0] + [0, 0.6, 0], world[0]])
-        draw_path(img, cam, self.views.R[v], self.views.t[v], world)
+        draw_path(img, cam, self.views.R[v], self.views.t[v], world,
+                  hidden=lambda pts: self.chooser.hidden_mask(v, pts))  # fmt: skip
         return to_jpeg(img)
 
     def minimap(self, nr: NavRoute | None = None) -> bytes:
