@@ -8,13 +8,15 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 # pycolmap's logging installs C signal handlers that abort the process on SIGTERM; imported
 # here, before uvicorn installs its own, a SIGTERM still shuts the service down gracefully
 # (and the localiser's matcher processes with it).
 import pycolmap  # noqa: F401
 from fastapi import FastAPI
-from fastapi.responses import RedirectResponse
+from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
 
 from services.api.app import router as api_router
 from services.common import get_records, get_store
@@ -22,6 +24,34 @@ from services.dashboard.app import router as dashboard_router
 from services.localize.app import LOCALIZERS
 from services.localize.app import router as localize_router
 from services.route.app import router as route_router
+
+# The mobile client (web/), built by scripts/setup.sh (npm ci && npm run build in web/).
+WEB_DIST = Path(__file__).resolve().parents[1] / "web" / "dist"
+
+
+class _Revalidated(StaticFiles):
+    """The client's files, revalidated on every load (cheap with ETags), so a phone picks
+    up a new build at once."""
+
+    def file_response(self, *args, **kwargs):
+        r = super().file_response(*args, **kwargs)
+        r.headers["Cache-Control"] = "no-cache"
+        return r
+
+
+def _mount_mobile(app: FastAPI) -> None:
+    if (WEB_DIST / "index.html").exists():
+        app.mount("/app", _Revalidated(directory=WEB_DIST, html=True), name="mobile")
+        return
+
+    @app.get("/app/", include_in_schema=False)
+    def mobile_not_built() -> HTMLResponse:
+        return HTMLResponse(
+            "<!doctype html><title>indoornav</title><p>The mobile client is not built: run "
+            "<code>scripts/setup.sh</code> (or <code>npm ci && npm run build</code> in "
+            "<code>web/</code>) and restart the service.</p>",
+            status_code=503,
+        )
 
 
 @asynccontextmanager
@@ -38,6 +68,8 @@ def create_app() -> FastAPI:
         "localisation, routes, and the operator dashboard (/dashboard/).",
         lifespan=lifespan,
     )
+    # Before the dashboard's routes, which still hold the first mobile page at /app/.
+    _mount_mobile(app)
     # Grouped by service, as they would run apart.
     app.include_router(localize_router)
     app.include_router(route_router)

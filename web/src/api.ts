@@ -1,0 +1,138 @@
+// The JSON API of DESIGN.md, typed as this client uses it, with timeouts and messages a
+// person on a phone can act on.
+
+export type Vec3 = [number, number, number];
+
+export interface Located {
+  found: true;
+  position: Vec3;
+  heading_deg: number;
+  inliers: number;
+  map_version: string;
+  elapsed_ms: number;
+}
+export interface NotFound {
+  found: false;
+  reason: string;
+}
+export type LocalizeAnswer = Located | NotFound;
+
+export interface Poi {
+  id: string;
+  name: string;
+  position: Vec3;
+}
+
+export type Action =
+  | "start" | "left" | "right" | "slight_left" | "slight_right" | "straight" | "around" | "arrive";
+
+export interface Instruction {
+  action: Action;
+  text: string;
+  distance_m: number;
+  position: Vec3;
+  image_url: string | null;
+}
+
+export interface Route {
+  length_m: number;
+  path: Vec3[];
+  instructions: Instruction[];
+  minimap_url: string;
+  map_version?: string;
+}
+
+export type Endpoint = { position: Vec3 } | { poi: string };
+
+export interface Feature {
+  type: "Feature";
+  properties: { kind?: string; [k: string]: unknown };
+  geometry: { type: "Polygon" | "MultiPolygon" | string; coordinates: unknown };
+}
+export interface FloorPlan {
+  type: "FeatureCollection";
+  features: Feature[];
+}
+
+/** An error whose message is meant for the user; `retry` says whether trying again may help. */
+export class ApiError extends Error {
+  constructor(message: string, readonly status: number | null, readonly retry: boolean) {
+    super(message);
+  }
+}
+
+function detail(body: unknown): string | null {
+  if (body && typeof body === "object" && "detail" in body) {
+    const d = (body as { detail: unknown }).detail;
+    if (typeof d === "string") return d;
+    if (Array.isArray(d)) return d.map((e) => (e && typeof e === "object" && "msg" in e ? String(e.msg) : String(e))).join("; ");
+  }
+  return null;
+}
+
+/** fetch + JSON with a deadline. `onSlow` fires once when the answer takes longer than usual. */
+export async function request<T>(
+  url: string,
+  init: RequestInit & { timeoutMs?: number; onSlow?: () => void; slowMs?: number } = {},
+): Promise<T> {
+  const { timeoutMs = 30_000, onSlow, slowMs = 6_000, ...rest } = init;
+  const ctl = new AbortController();
+  const timer = setTimeout(() => ctl.abort(), timeoutMs);
+  const slow = onSlow ? setTimeout(onSlow, slowMs) : undefined;
+  let r: Response;
+  try {
+    // no-store: nothing about the user (photos, positions) stays in the browser's cache.
+    r = await fetch(url, { ...rest, signal: ctl.signal, cache: "no-store", credentials: "omit" });
+  } catch (e) {
+    if (ctl.signal.aborted) {
+      throw new ApiError(`The server did not answer within ${Math.round(timeoutMs / 1000)} s. Try again.`, null, true);
+    }
+    throw new ApiError("Could not reach the server. Check your connection and try again.", null, true);
+  } finally {
+    clearTimeout(timer);
+    if (slow !== undefined) clearTimeout(slow);
+  }
+  let body: unknown = null;
+  try {
+    body = await r.json();
+  } catch {
+    body = null;
+  }
+  if (!r.ok) {
+    const d = detail(body);
+    if (r.status === 503) {
+      throw new ApiError(`The service is busy or not ready${d ? `: ${d}` : ""}. Try again in a moment.`, 503, true);
+    }
+    if (r.status >= 500) {
+      throw new ApiError(`The server failed (${r.status}). Try again.`, r.status, true);
+    }
+    throw new ApiError(d ?? `The request was refused (${r.status}).`, r.status, false);
+  }
+  if (body === null) throw new ApiError("The server sent an unreadable answer. Try again.", r.status, true);
+  return body as T;
+}
+
+const enc = encodeURIComponent;
+
+export const api = {
+  maps: () => request<{ maps: string[] }>("/v1/maps", { timeoutMs: 15_000 }),
+  pois: (map: string) => request<{ pois: Poi[] }>(`/v1/maps/${enc(map)}/pois`, { timeoutMs: 15_000 }),
+  floorplan: (map: string) => request<FloorPlan>(`/v1/maps/${enc(map)}/floorplan.geojson`, { timeoutMs: 20_000 }),
+  localize(map: string, photo: File, onSlow: () => void): Promise<LocalizeAnswer> {
+    // The photo goes as taken: its EXIF focal length helps the localiser, and a resized
+    // copy would lose it. Phones send a few MB; the deadline allows a slow uplink.
+    const fd = new FormData();
+    fd.append("image", photo, photo.name || "photo.jpg");
+    return request<LocalizeAnswer>(`/v1/maps/${enc(map)}/localize`, {
+      method: "POST", body: fd, timeoutMs: 90_000, onSlow,
+    });
+  },
+  route(map: string, from: Endpoint, to: Endpoint, heading?: number): Promise<Route> {
+    const body: Record<string, unknown> = { from, to };
+    if (heading !== undefined) body.heading_deg = heading;
+    return request<Route>(`/v1/maps/${enc(map)}/route`, {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+      timeoutMs: 30_000,
+    });
+  },
+};

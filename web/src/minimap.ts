@@ -1,0 +1,151 @@
+// The minimap: the map's floor plan seen from above (x right, z down the page, as the
+// dashboard and the server's minimap draw it), with the user, the route and the step shown.
+
+import type { FloorPlan, Vec3 } from "./api";
+
+type Ring = [number, number][];
+type Poly = Ring[]; // outer ring, then holes
+
+export interface MinimapState {
+  plan: FloorPlan | null;
+  me?: { position: Vec3; heading_deg: number } | null;
+  path?: Vec3[] | null;
+  goal?: Vec3 | null;
+  step?: Vec3 | null;
+  pois?: { name: string; position: Vec3 }[];
+}
+
+function polygons(plan: FloorPlan, kind: string): Poly[] {
+  const out: Poly[] = [];
+  for (const f of plan.features) {
+    if (f.properties.kind !== kind) continue;
+    if (f.geometry.type === "Polygon") out.push(f.geometry.coordinates as Poly);
+    else if (f.geometry.type === "MultiPolygon") out.push(...(f.geometry.coordinates as Poly[]));
+  }
+  return out;
+}
+
+export class Minimap {
+  private state: MinimapState = { plan: null };
+
+  constructor(private readonly canvas: HTMLCanvasElement) {
+    // Redraw at the new width when the phone turns or the page reflows.
+    new ResizeObserver(() => this.draw()).observe(canvas);
+  }
+
+  set(state: MinimapState): void {
+    this.state = state;
+    this.draw();
+  }
+
+  draw(): void {
+    const c = this.canvas;
+    const cssW = c.clientWidth;
+    if (cssW === 0) return; // hidden: drawn when shown
+    const { plan } = this.state;
+    const pts: [number, number][] = [];
+    if (plan) for (const poly of [...polygons(plan, "boundary"), ...polygons(plan, "walkable")]) pts.push(...poly[0]);
+    const extra = [this.state.me?.position, ...(this.state.path ?? []), this.state.goal].filter(Boolean) as Vec3[];
+    for (const p of extra) pts.push([p[0], p[2]]);
+    if (pts.length === 0) {
+      c.height = 0;
+      c.removeAttribute("data-drawn");
+      return;
+    }
+    let [xmin, zmin, xmax, zmax] = [Infinity, Infinity, -Infinity, -Infinity];
+    for (const [x, z] of pts) {
+      xmin = Math.min(xmin, x); xmax = Math.max(xmax, x);
+      zmin = Math.min(zmin, z); zmax = Math.max(zmax, z);
+    }
+    const pad = 0.4;
+    xmin -= pad; zmin -= pad; xmax += pad; zmax += pad;
+    const scale = cssW / Math.max(xmax - xmin, 1e-6);
+    // Tall rooms would push the instructions off a phone screen: cap the height.
+    const cssH = Math.min(Math.round((zmax - zmin) * scale), Math.round(window.innerHeight * 0.45));
+    const s = Math.min(scale, cssH / Math.max(zmax - zmin, 1e-6));
+    const ox = (cssW - (xmax - xmin) * s) / 2, oz = (cssH - (zmax - zmin) * s) / 2;
+    const dpr = window.devicePixelRatio || 1;
+    c.width = Math.round(cssW * dpr);
+    c.height = Math.round(cssH * dpr);
+    c.style.height = `${cssH}px`;
+    const g = c.getContext("2d");
+    if (!g) return;
+    g.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const X = (x: number) => ox + (x - xmin) * s;
+    const Z = (z: number) => oz + (z - zmin) * s;
+
+    g.fillStyle = "#d9dde3";
+    g.fillRect(0, 0, cssW, cssH);
+    const fillPolys = (polys: Poly[], fill: string, stroke?: string, width = 1) => {
+      for (const poly of polys) {
+        g.beginPath();
+        for (const ring of poly) {
+          ring.forEach(([x, z], i) => (i === 0 ? g.moveTo(X(x), Z(z)) : g.lineTo(X(x), Z(z))));
+          g.closePath();
+        }
+        g.fillStyle = fill;
+        g.fill("evenodd");
+        if (stroke) { g.strokeStyle = stroke; g.lineWidth = width; g.stroke(); }
+      }
+    };
+    if (plan) {
+      const walk = polygons(plan, "walkable");
+      const boundary = polygons(plan, "boundary");
+      fillPolys(boundary, "#8a837b");
+      fillPolys(walk.length ? walk : boundary, "#fbfaf6");
+      fillPolys(polygons(plan, "obstacle"), "#8a837b");
+      for (const poly of boundary) {
+        g.beginPath();
+        poly[0].forEach(([x, z], i) => (i === 0 ? g.moveTo(X(x), Z(z)) : g.lineTo(X(x), Z(z))));
+        g.closePath();
+        g.strokeStyle = "#2b2b2b"; g.lineWidth = 2; g.stroke();
+      }
+    }
+    for (const p of this.state.pois ?? []) {
+      g.fillStyle = "#5b2a86";
+      g.beginPath(); g.arc(X(p.position[0]), Z(p.position[2]), 3.5, 0, 2 * Math.PI); g.fill();
+    }
+    const path = this.state.path;
+    if (path && path.length >= 2) {
+      g.lineJoin = "round"; g.lineCap = "round";
+      g.strokeStyle = "#ffffff"; g.lineWidth = 8;
+      g.beginPath(); path.forEach((p, i) => (i === 0 ? g.moveTo(X(p[0]), Z(p[2])) : g.lineTo(X(p[0]), Z(p[2])))); g.stroke();
+      g.strokeStyle = "#0b4f9c"; g.lineWidth = 4.5; g.stroke();
+    }
+    const goal = this.state.goal ?? (path && path.length ? path[path.length - 1] : null);
+    if (goal) {
+      const gx = X(goal[0]), gz = Z(goal[2]);
+      g.fillStyle = "#c62828"; g.strokeStyle = "#fff"; g.lineWidth = 2;
+      g.beginPath(); g.moveTo(gx, gz); g.arc(gx, gz - 14, 7, Math.PI * 0.8, Math.PI * 0.2); g.closePath(); g.fill(); g.stroke();
+      g.fillStyle = "#fff"; g.beginPath(); g.arc(gx, gz - 14, 2.5, 0, 2 * Math.PI); g.fill();
+    }
+    const step = this.state.step;
+    if (step) {
+      g.strokeStyle = "#e65100"; g.lineWidth = 3.5;
+      g.beginPath(); g.arc(X(step[0]), Z(step[2]), 11, 0, 2 * Math.PI); g.stroke();
+    }
+    const me = this.state.me;
+    if (me) {
+      const mx = X(me.position[0]), mz = Z(me.position[2]);
+      // Heading per DESIGN.md: atan2(dz, dx) on the floor; z grows down the page, as here.
+      const h = (me.heading_deg * Math.PI) / 180;
+      g.fillStyle = "rgba(11, 79, 156, 0.25)";
+      g.beginPath(); g.moveTo(mx, mz); g.arc(mx, mz, 34, h - 0.5, h + 0.5); g.closePath(); g.fill();
+      g.fillStyle = "#0b4f9c"; g.strokeStyle = "#fff"; g.lineWidth = 3;
+      g.beginPath(); g.arc(mx, mz, 8, 0, 2 * Math.PI); g.fill(); g.stroke();
+      g.fillStyle = "#0b4f9c";
+      g.beginPath();
+      g.moveTo(mx + Math.cos(h) * 20, mz + Math.sin(h) * 20);
+      g.lineTo(mx + Math.cos(h + 2.6) * 9, mz + Math.sin(h + 2.6) * 9);
+      g.lineTo(mx + Math.cos(h - 2.6) * 9, mz + Math.sin(h - 2.6) * 9);
+      g.closePath(); g.fill();
+    }
+    // A one-metre bar, so distances on the picture can be judged.
+    g.fillStyle = "rgba(255, 255, 255, 0.85)";
+    g.fillRect(4, 4, s + 40, 20);
+    g.strokeStyle = "#1b1f24"; g.lineWidth = 3;
+    g.beginPath(); g.moveTo(10, 14); g.lineTo(10 + s, 14); g.stroke();
+    g.fillStyle = "#1b1f24"; g.font = "12px system-ui, sans-serif"; g.fillText("1 m", 14 + s, 18);
+    c.dataset.drawn = [me ? "me" : "", path ? "path" : "", plan ? "plan" : ""].filter(Boolean).join(" ");
+  }
+}
