@@ -25,4 +25,12 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[dev]"
+
+# The mobile web client: its pinned npm packages (web/package-lock.json), then its build
+# into web/dist, which the gateway serves at /app/. Needs Node 20 and npm.
+if ! command -v npm >/dev/null; then
+  echo "setup: npm not found: install Node 20 and npm to build the mobile client (web/)" >&2
+  exit 1
+fi
+(cd web && npm ci --no-audit --no-fund --loglevel=error && npm run --silent build)
 echo "setup: ok ($(.venv/bin/python -c 'import pycolmap, open3d; print("pycolmap", pycolmap.__version__, "open3d", open3d.__version__)'))" >&2
