@@ -1,0 +1,255 @@
+# The whole system on one or a few hosts: object store, queue, a Ray cluster for map
+# builds, Celery workers for the job queue, and the services.
+#
+#   cp .env.example .env   # then change the passwords
+#   docker compose up -d --build
+#   docker compose up -d --scale ray-worker=4 --scale worker=2   # more of either
+#
+# Every setting comes from the environment (.env); the INDOORNAV_* names are the ones
+# contracts/settings.py reads, RAY_ADDRESS the one pipeline/parallel.py reads.
+# tests/test_deploy_compose.py checks this file against the code (no Docker engine needed).
+# Sizing: deploy/README.md.
+
+name: indoornav
+
+x-indoornav-env: &indoornav-env
+  INDOORNAV_HOME: /data
+  INDOORNAV_WORK_DIR: /scratch
+  INDOORNAV_STORE: s3
+  INDOORNAV_S3_ENDPOINT: minio:9000
+  INDOORNAV_S3_ACCESS_KEY: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
+  INDOORNAV_S3_SECRET_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
+  INDOORNAV_S3_BUCKET: ${INDOORNAV_S3_BUCKET:-indoornav}
+  INDOORNAV_S3_SECURE: "false"
+  INDOORNAV_S3_REGION: ${INDOORNAV_S3_REGION:-us-east-1}
+  INDOORNAV_REDIS_URL: redis://redis:6379/0
+  INDOORNAV_QUEUE_NAME: ${INDOORNAV_QUEUE_NAME:-indoornav}
+  INDOORNAV_JOB_VISIBILITY_TIMEOUT_S: ${INDOORNAV_JOB_VISIBILITY_TIMEOUT_S:-14400}
+  INDOORNAV_VERSION_POLL_S: ${INDOORNAV_VERSION_POLL_S:-1.0}
+  RAY_AUTH_MODE: disabled
+  RAY_USAGE_STATS_ENABLED: "0"
+
+# The services wait for the store (bucket made) and the queue.
+x-needs-store-and-queue: &needs-store-and-queue
+  minio-init:
+    condition: service_completed_successfully
+  redis:
+    condition: service_healthy
+
+x-service: &service
+  image: indoornav-services:${INDOORNAV_IMAGE_TAG:-latest}
+  build:
+    context: .
+    dockerfile: deploy/services.Dockerfile
+  environment: *indoornav-env
+  restart: unless-stopped
+  depends_on: *needs-store-and-queue
+
+x-ray-node: &ray-node
+  image: indoornav-worker:${INDOORNAV_IMAGE_TAG:-latest}
+  build:
+    context: .
+    dockerfile: deploy/worker.Dockerfile
+  environment: *indoornav-env
+  restart: unless-stopped
+  init: true
+  # Ray's object store lives in /dev/shm; Docker's default of 64 MB would push it to disk.
+  shm_size: ${RAY_SHM_SIZE:-2gb}
+  # Ray tasks read a job's photos by path from the worker's scratch space, so every Ray
+  # node mounts the same volume at the same path (on several hosts: a shared filesystem).
+  volumes:
+    - worker-scratch:/scratch
+
+services:
+  minio:
+    image: minio/minio:${MINIO_TAG:-RELEASE.2025-04-22T22-12-26Z}
+    command: ["server", "/data", "--address", ":9000", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
+    ports:
+      - "${MINIO_CONSOLE_PORT:-9001}:9001"
+    volumes:
+      - minio-data:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    restart: unless-stopped
+
+  # Creates the bucket once MinIO answers, then exits; everything else waits for it.
+  minio-init:
+    image: minio/mc:${MINIO_MC_TAG:-RELEASE.2025-04-16T18-13-26Z}
+    depends_on:
+      minio:
+        condition: service_healthy
+    environment:
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
+      INDOORNAV_S3_BUCKET: ${INDOORNAV_S3_BUCKET:-indoornav}
+    entrypoint:
+      - /bin/sh
+      - -c
+      - >-
+        mc alias set store http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" &&
+        mc mb --ignore-existing "store/$$INDOORNAV_S3_BUCKET"
+    restart: "no"
+
+  # Broker and job records. Append-only file plus snapshots: a restart loses no job.
+  redis:
+    image: redis:${REDIS_TAG:-7.4-alpine}
+    command: ["redis-server", "--port", "6379", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "300", "1"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "-p", "6379", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 12
+    restart: unless-stopped
+
+  # Ray: one head, N workers (--scale ray-worker=N). The head takes no tasks (num-cpus 0)
+  # so a busy node never slows the cluster's control plane.
+  ray-head:
+    <<: *ray-node
+    command:
+      - ray
+      - start
+      - --head
+      - --block
+      - --port=6379
+      - --num-cpus=0
+      - --object-store-memory=${RAY_OBJECT_STORE_BYTES:-2000000000}
+      - --include-dashboard=true
+      - --dashboard-host=0.0.0.0
+      - --dashboard-port=8265
+      - --disable-usage-stats
+    ports:
+      - "${RAY_DASHBOARD_PORT:-8265}:8265"
+    healthcheck:
+      test: ["CMD", "ray", "health-check", "--address=ray-head:6379"]
+      interval: 10s
+      timeout: 10s
+      retries: 12
+      start_period: 20s
+
+  ray-worker:
+    <<: *ray-node
+    command:
+      - ray
+      - start
+      - --block
+      - --address=ray-head:6379
+      - --num-cpus=${RAY_CPUS_PER_NODE:-4}
+      - --object-store-memory=${RAY_OBJECT_STORE_BYTES:-2000000000}
+      - --disable-usage-stats
+    deploy:
+      replicas: ${RAY_WORKERS:-2}
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import psutil, sys; sys.exit(0 if any(p.name() == 'raylet' for p in psutil.process_iter()) else 1)"]
+      interval: 15s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
+
+  # Celery workers: each takes one job at a time (solo pool) and drives its build on the
+  # Ray cluster. A Ray driver must run on a Ray node, so each worker joins the cluster as
+  # a node without CPUs (it runs the driver only: the mapper, database writes), then
+  # starts Celery. Distinct hostnames (%h = the container's) tell the workers apart.
+  worker:
+    <<: *ray-node
+    environment:
+      <<: *indoornav-env
+      RAY_ADDRESS: ray-head:6379
+    command:
+      - /bin/sh
+      - -c
+      - >-
+        ray start --address=ray-head:6379 --num-cpus=0 --disable-usage-stats &&
+        exec celery -A workers.celery_app:app worker --pool solo
+        -Q "$$INDOORNAV_QUEUE_NAME" -n worker@%h --without-gossip --without-mingle -l INFO
+    deploy:
+      replicas: ${CELERY_WORKERS:-2}
+    depends_on:
+      <<: *needs-store-and-queue
+      ray-head:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A workers.celery_app:app inspect ping -d worker@$$HOSTNAME --timeout 10"]
+      interval: 60s
+      timeout: 30s
+      retries: 3
+      start_period: 60s
+
+  # The services, each alone (scale localize for query load), and the gateway that serves
+  # all of them behind one address (what `indoornav serve` runs; the phone page and the
+  # dashboard use it).
+  api:
+    <<: *service
+    command: ["uvicorn", "services.api.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${API_PORT:-8001}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v1/maps', timeout=5)"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 20s
+
+  localize:
+    <<: *service
+    command: ["uvicorn", "services.localize.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${LOCALIZE_PORT:-8002}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 20s
+
+  route:
+    <<: *service
+    command: ["uvicorn", "services.route.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${ROUTE_PORT:-8003}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 20s
+
+  dashboard:
+    <<: *service
+    command: ["uvicorn", "services.dashboard.app:app", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${DASHBOARD_PORT:-8004}:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/dashboard/', timeout=5)"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 20s
+
+  gateway:
+    <<: *service
+    command: ["uvicorn", "services.gateway:app", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "${GATEWAY_PORT:-8000}:8000"
+    healthcheck:
+      # /healthz answers only when the store and Redis do.
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
+      interval: 10s
+      timeout: 8s
+      retries: 6
+      start_period: 20s
+
+volumes:
+  minio-data:
+  redis-data:
+  worker-scratch:
