@@ -43,6 +43,8 @@ let routeMap: Minimap;
 
 function setStatus(text: string | null, kind: "busy" | "error" | "info" = "info", retry?: () => void): void {
   const el = $("status");
+  // While a request runs the screen below is greyed out and ignores taps.
+  document.querySelector("main")?.setAttribute("aria-busy", String(kind === "busy" && text !== null));
   el.replaceChildren();
   if (text === null) {
     el.hidden = true;
@@ -164,8 +166,10 @@ async function locate(file: File, purpose: Purpose): Promise<void> {
       setStatus("Still working: the server is busy. Keep this page open.", "busy"),
     );
     if (!r.found) {
-      $("notfound-reason").textContent = r.reason ? `(${r.reason})` : "";
+      $("notfound-reason").textContent = r.reason ? `Details: ${r.reason}.` : "";
       $("notfound").hidden = false;
+      $("tips-locate").hidden = true;
+      $("locate-text").textContent = "Take another photo";
       setStatus(null);
       if (purpose === "lost") state.rerouteAfterLocate = true;
       show("locate");
@@ -173,6 +177,8 @@ async function locate(file: File, purpose: Purpose): Promise<void> {
       return;
     }
     state.here = r;
+    $("tips-locate").hidden = false;
+    $("locate-text").textContent = "Locate me";
     describeHere();
     renderPlaces();
     if ((purpose === "lost" || state.rerouteAfterLocate) && state.dest) {
