@@ -187,6 +187,12 @@ def _cabinet(label: str, x0, z0, x1, z1, h: float, front: str) -> Box:
     )
 
 
+def _desk(label: str, x0, z0, x1, z1) -> Box:
+    """A help desk with drawers on both long sides."""
+    faces = {"nx": "cabinet", "px": "cabinet"}
+    return Box(label, "desk", (x0, 0, z0), (x1, 1.0, z1), faces, default="wood", obstacle=True)
+
+
 def _lamps(W: float, D: float, H: float, spacing: float) -> tuple[tuple[float, float, float], ...]:
     nx, nz = max(1, round(W / spacing)), max(1, round(D / spacing))
     return tuple(
@@ -213,17 +219,7 @@ def library(size: str) -> Scene:
         boxes.append(_cabinet("cabinet_1", 8.0, 0.0, 11.0, 0.5, 1.0, "pz"))
         boxes.append(_cabinet("cabinet_2", 13.0, 0.0, 15.0, 0.5, 1.3, "pz"))
         boxes.append(_cabinet("cabinet_3", 18.5, 12.5, 22.5, 13.0, 1.1, "nz"))
-        boxes.append(
-            Box(
-                "desk",
-                "desk",
-                (2.6, 0, 5.6),
-                (3.8, 1.0, 7.6),
-                {"nx": "cabinet", "px": "cabinet"},
-                default="wood",
-                obstacle=True,
-            )
-        )
+        boxes.append(_desk("desk", 2.6, 5.6, 3.8, 7.6))
         return Scene(
             "library-full",
             W,
@@ -245,17 +241,7 @@ def library(size: str) -> Scene:
         boxes += _chair("chair_1b", 9.6, 4.05, "nz")
         boxes.append(_pillar("pillar_1", 9.3, 5.6, H))
         boxes.append(_cabinet("cabinet_1", 6.0, 0.0, 8.0, 0.45, 1.1, "pz"))
-        boxes.append(
-            Box(
-                "desk",
-                "desk",
-                (2.2, 0, 3.4),
-                (3.0, 1.0, 4.8),
-                {"nx": "cabinet", "px": "cabinet"},
-                default="wood",
-                obstacle=True,
-            )
-        )
+        boxes.append(_desk("desk", 2.2, 3.4, 3.0, 4.8))
         return Scene(
             "library-small",
             W,
