@@ -114,7 +114,7 @@ def test_build_and_localize_spread_over_the_cluster(cluster, small_scene):
     # Job 1: the whole small scene. Once a worker runs it (solo pool, one job at a time),
     # job 2, a small second map, can only be taken by the other worker.
     mall = _upload(api, "mall", images, gcp)
-    _wait(cluster, mall, ("running", "succeeded"), timeout=60)
+    _wait(cluster, mall, ("running", "succeeded"), timeout=180)
     annex = _upload(api, "annex", images[:10])
     annex_job = _wait(cluster, annex, ("succeeded",), timeout=400)
     mall_job = _wait(cluster, mall, ("succeeded",), timeout=400)

@@ -1,0 +1,164 @@
+"""Cost per photo of each build stage, measured from real build reports, and the cluster a
+10,000-photo mall needs by extrapolation (deploy/README.md quotes its output).
+
+    python deploy/sizing.py REPORT.json [REPORT.json ...] [--photos 10000] [--cores 64]
+
+A report is a published version's report.json (pipeline/mapping/build.py writes it): per
+stage, wall seconds and CPU seconds (the driver's, every thread, plus its Ray tasks'). CPU
+seconds are what is extrapolated: on a shared machine wall time says more about the
+neighbours than about the build.
+
+The model:
+- features, retrieval, matching and the localisation index scale with the photo count
+  (pairs per photo are bounded: a capture-order window plus k retrieval partners), and
+  run as Ray tasks, so they divide by the cluster's cores;
+- the mapper (incremental SfM with its bundle adjustments) runs in one process on the
+  driver: it grows faster than linearly, t = a * n^b, with b fitted from the two largest
+  reports of different sizes (or given with --mapping-exponent when only one exists);
+  its threads use the driver host's cores only.
+Writes bench/results/deploy_sizing.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PARALLEL = ("features", "retrieval", "matching", "localization_index", "bundle")
+SERIAL = ("mapping", "merging", "georeferencing")
+
+
+@dataclass
+class Measured:
+    source: str
+    photos: int
+    registered: int | None
+    pairs: int
+    ray_cpus: int
+    wall_s: dict[str, float]
+    cpu_s: dict[str, float]
+
+    def per_photo(self, stage: str) -> float:
+        return self.cpu_s.get(stage, 0.0) / self.photos
+
+
+def load(path: Path) -> Measured:
+    r = json.loads(path.read_text())
+    if "mall" in r:  # tests/artifacts/deploy_cluster_report.json wraps the report
+        r = r["mall"]["report"]
+    if not r.get("cpu_s"):
+        raise SystemExit(f"{path}: no cpu_s (a report from before CPU times were recorded)")
+    stats = path.with_name("stats.json")
+    reg = json.loads(stats.read_text())["photos_registered"] if stats.exists() else None
+    return Measured(
+        source=str(path),
+        photos=int(r["photos_given"]),
+        registered=reg,
+        pairs=int(r.get("pairs_matched", 0)),
+        ray_cpus=int(r.get("ray", {}).get("cpus", 0)),
+        wall_s={k: float(v) for k, v in r["timings_s"].items()},
+        cpu_s={k: float(v) for k, v in r["cpu_s"].items()},
+    )
+
+
+def extrapolate(
+    ms: list[Measured], photos: int, cores: int, driver_cores: int, exponent: float | None
+) -> dict:
+    ms = sorted(ms, key=lambda m: m.photos)
+    big = ms[-1]
+    sizes = {}
+    for m in ms:
+        sizes[m.photos] = m
+    if exponent is None:
+        if len(sizes) < 2:
+            raise SystemExit("one report size only: give --mapping-exponent")
+        (n1, m1), (n2, m2) = sorted(sizes.items())[-2:]
+        t1, t2 = (sum(m.cpu_s.get(s, 0.0) for s in SERIAL) for m in (m1, m2))
+        exponent = math.log(t2 / t1) / math.log(n2 / n1)
+    serial_big = sum(big.cpu_s.get(s, 0.0) for s in SERIAL)
+    scale = photos / big.photos
+    par_cpu = sum(big.cpu_s.get(s, 0.0) for s in PARALLEL) * scale
+    ser_cpu = serial_big * scale**exponent
+    # Ray tasks divide over every core of the cluster. The mapper's threads use the driver
+    # host only, and only partly (bundle adjustment is threaded, registration and
+    # triangulation much less): its wall time lies between CPU / driver cores and CPU.
+    out = {
+        "photos": photos,
+        "cores": cores,
+        "driver_cores": driver_cores,
+        "mapping_exponent": round(exponent, 3),
+        "parallel_cpu_h": round(par_cpu / 3600, 2),
+        "wall_h_parallel_stages": round(par_cpu / cores / 3600, 2),
+        "mapper_cpu_h_one_model": round(ser_cpu / 3600, 2),
+        "wall_h_mapper_one_model": [
+            round(ser_cpu / driver_cores / 3600, 2),
+            round(ser_cpu / 3600, 2),
+        ],
+    }
+    # The same mall split into areas mapped as separate jobs on separate worker hosts.
+    for parts in (4, 8):
+        per = serial_big * (photos / parts / big.photos) ** exponent
+        out[f"mapper_cpu_h_{parts}_areas"] = round(per * parts / 3600, 2)
+        out[f"wall_h_mapper_{parts}_areas"] = [
+            round(per / driver_cores / 3600, 2),
+            round(per / 3600, 2),
+        ]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("reports", nargs="+", type=Path)
+    ap.add_argument("--photos", type=int, default=10_000)
+    ap.add_argument("--cores", type=int, default=64, help="Ray CPUs of the cluster")
+    ap.add_argument("--driver-cores", type=int, default=16, help="cores of a worker host")
+    ap.add_argument("--mapping-exponent", type=float, default=None)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "deploy_sizing.json")
+    args = ap.parse_args(argv)
+    ms = [load(p) for p in args.reports]
+    stages = [
+        s for s in (*PARALLEL[:3], *SERIAL[:2], *PARALLEL[3:]) if any(s in m.cpu_s for m in ms)
+    ]
+    head = f"{'stage':<20}" + "".join(f"{m.photos:>10} ph" for m in ms)
+    print("CPU seconds per photo")
+    print(head)
+    for s in [*stages, "total"]:
+        print(f"{s:<20}" + "".join(f"{m.per_photo(s):>13.3f}" for m in ms))
+    print(f"{'pairs per photo':<20}" + "".join(f"{m.pairs / m.photos:>13.1f}" for m in ms))
+    print(
+        f"{'wall s per photo':<20}" + "".join(f"{m.wall_s['total'] / m.photos:>13.3f}" for m in ms)
+    )
+    ext = extrapolate(ms, args.photos, args.cores, args.driver_cores, args.mapping_exponent)
+    print(f"\nextrapolated to {args.photos} photos, {args.cores} Ray cores:")
+    for k, v in ext.items():
+        print(f"  {k:<28} {v}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
+        json.dumps(
+            {
+                "measured": [
+                    {
+                        **asdict(m),
+                        "cpu_s_per_photo": {
+                            s: round(m.per_photo(s), 4) for s in [*stages, "total"]
+                        },
+                    }
+                    for m in ms
+                ],
+                "extrapolation": ext,
+                "note": "CPU seconds from build reports; 2-core machine shared with other work",
+            },
+            indent=2,
+        )
+    )
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
