@@ -175,7 +175,10 @@ def match_and_store(
     cameras: Sequence[object],
     options: MatchOptions,
     step: Callable[[int], None] | None,
+    capture_gap: Callable[[int, int], int | None] | None = None,
 ) -> tuple[list[PairResult], int]:
+    """Match and verify (Ray), then write (driver). `capture_gap(i, j)`: how far apart the
+    two photos were taken in the walk (None: unknown); default |i - j|."""
     if not pairs:
         return [], 0
     results = match_pairs(
@@ -186,7 +189,7 @@ def match_and_store(
         options,
         progress=step,
     )
-    return results, write_to_database(db, image_ids, results)
+    return results, write_to_database(db, image_ids, results, options, capture_gap)
 
 
 def write_model(rec, model_dir: Path) -> None:
@@ -377,6 +380,7 @@ def merge_fragments(
     options: BuildOptions,
     timer: Timer,
     candidates: set[str] | None = None,
+    capture_gap: Callable[[int, int], int | None] | None = None,
 ) -> tuple[list, MergeReport]:
     """Re-match across fragment boundaries and continue the largest model (merge.py).
     `candidates`: the photos that should be in the model (default: all)."""
@@ -401,7 +405,7 @@ def merge_fragments(
         with timer.stage("merging"):
             step = timer.counter("merging", len(pairs))
             results, verified = match_and_store(
-                db, pairs, features, image_ids, cameras, options.match, step
+                db, pairs, features, image_ids, cameras, options.match, step, capture_gap
             )
             matched.update(pairs)
             report.pairs_added += len(pairs)

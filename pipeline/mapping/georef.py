@@ -212,6 +212,13 @@ def georeference(rec, gcps: list[GCP] | None, options: GeorefOptions) -> GeorefR
             res = np.linalg.norm(T.apply(src) - dst, axis=1)
             if len(usable) == 3:
                 warnings.append("only 3 control points: a bad one cannot be detected")
+            worst = float(res[mask].max())
+            if worst > options.gcp_inlier_threshold_m:
+                warnings.append(
+                    f"no 3 control points agree with the model within "
+                    f"{options.gcp_inlier_threshold_m} m (worst {worst:.2f} m): the model or "
+                    "the GCP file is wrong"
+                )
             rec.transform(T.to_pycolmap())
             return GeorefResult(
                 metric=True,

@@ -70,7 +70,7 @@ class GrowOptions:
     k_map: int = 8  # map photos retrieved per new photo
     rep_every: int = 10  # every n-th new photo is a representative
     spread: int = 12  # map photos spread over the map, matched with each representative
-    min_connect_inliers: int = 30  # a verified pair this strong links the set to the map
+    min_connect_inliers: int = 50  # a verified pair this strong links the set to the map
 
 
 def _old_features(db, names_ids: list[tuple[str, int]]) -> list[ImageFeatures]:
@@ -177,9 +177,20 @@ def grow_map(
             pairs |= {(M + i, M + j) for i, j in nn}
             pairs = sorted(pairs)
 
+            def capture_gap(i: int, j: int) -> int | None:
+                # new photos know their walk order; a map photo's distance to them does not
+                return abs(i - j) if i >= M and j >= M else None
+
             with timer.stage("matching"):
                 results, verified = match_and_store(
-                    db, pairs, feats, ids, cams, bo.match, timer.counter("matching", len(pairs))
+                    db,
+                    pairs,
+                    feats,
+                    ids,
+                    cams,
+                    bo.match,
+                    timer.counter("matching", len(pairs)),
+                    capture_gap,
                 )
             linked = {
                 r.j - M
@@ -229,6 +240,7 @@ def grow_map(
                     options=bo,
                     timer=timer,
                     candidates=set(all_names),
+                    capture_gap=capture_gap,
                 )
                 verified += merge_report.verified_added
             else:

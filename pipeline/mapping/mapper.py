@@ -25,10 +25,10 @@ class MapperOptions:
     seed: int = 0
     # Small fragments are still worth keeping: merging can join them to the main model.
     min_model_size: int = 3
-    # Fewer inliers than COLMAP's 30 let a photo of a weakly textured corner register; the
-    # 2-D/3-D inlier ratio still guards against wrong registrations.
-    abs_pose_min_num_inliers: int = 20
-    init_min_num_inliers: int = 60
+    # COLMAP's defaults: fewer inliers (tried: 20) let repeated shelves register photos in
+    # the wrong place.
+    abs_pose_min_num_inliers: int = 30
+    init_min_num_inliers: int = 100
 
 
 def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = None):

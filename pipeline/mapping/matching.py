@@ -26,6 +26,13 @@ class MatchOptions:
     max_ratio: float = 0.8
     max_distance: float = 0.7  # radians between descriptors, as COLMAP's SIFT matcher
     min_num_inliers: int = 15
+    # Photos far apart in capture order must agree on more inliers: in a library the same
+    # kind of shelf repeats, and on the rendered scene half of the verified non-neighbour
+    # pairs with 15-35 inliers joined photos of opposite walls; from 50 on, 2 of 536 were
+    # left (measured on full-1's first 75 photos, docs/map_bundle.md). Neighbours in the
+    # walk (gap <= near_gap) overlap by construction and keep COLMAP's 15.
+    min_num_inliers_far: int = 50
+    near_gap: int = 3
     ransac_max_error: float = 4.0  # px
     seed: int = 0
 
@@ -136,17 +143,36 @@ def match_pairs(
     )
 
 
-def write_to_database(database, image_ids: Sequence[int], results: Sequence[PairResult]) -> int:
+def required_inliers(options: MatchOptions, capture_gap: int | None) -> int:
+    """Inliers a pair needs to count as verified; `capture_gap` None: unknown (a new photo
+    against a map photo), treated as far."""
+    if capture_gap is not None and capture_gap <= options.near_gap:
+        return options.min_num_inliers
+    return max(options.min_num_inliers, options.min_num_inliers_far)
+
+
+def write_to_database(
+    database,
+    image_ids: Sequence[int],
+    results: Sequence[PairResult],
+    options: MatchOptions | None = None,
+    capture_gap: Callable[[int, int], int | None] | None = None,
+) -> int:
     """Write raw matches and verified geometries, from the driver, in one transaction.
-    Returns the number of verified pairs."""
+    A pair below `required_inliers` is stored as failed (its raw matches kept) and its
+    `num_inliers` set to 0. Returns the number of verified pairs."""
     import pycolmap
 
+    options = options or MatchOptions()
     verified = 0
     with pycolmap.DatabaseTransaction(database):
         for r in results:
             a, b = image_ids[r.i], image_ids[r.j]
             if database.exists_matches(a, b):
                 continue
+            gap = capture_gap(r.i, r.j) if capture_gap else abs(r.i - r.j)
+            if r.num_inliers < required_inliers(options, gap):
+                r.num_inliers = 0
             database.write_matches(a, b, r.matches)
             if r.geometry is not None and r.num_inliers > 0:
                 database.write_two_view_geometry(a, b, r.geometry)
