@@ -99,15 +99,21 @@ def mobile_map(svc_stack, svc_built_map, small_scene) -> dict:
                          files={"image": (q["name"], data, "image/jpeg")}).json()  # fmt: skip
         if not loc["found"]:
             continue
-        body = {"from": {"position": loc["position"]}, "to": {"poi": "m-desk"},
-                "heading_deg": loc["heading_deg"]}  # fmt: skip
-        r = httpx.post(f"{base}/v1/maps/{m}/route", json=body, timeout=60)
-        if r.status_code == 200 and len(r.json()["instructions"]) >= 2:
+        ok = True
+        for poi in pois:
+            body = {"from": {"position": loc["position"]}, "to": {"poi": poi["id"]},
+                    "heading_deg": loc["heading_deg"]}  # fmt: skip
+            r = httpx.post(f"{base}/v1/maps/{m}/route", json=body, timeout=60)
+            ok = ok and r.status_code == 200 and len(r.json()["instructions"]) >= 2
+        if ok:
             good.append({**q, "located": loc["position"]})
         if len(good) == 3:
             break
     assert len(good) >= 2, "fewer than two query photos localise and route on this map"
-    return {"map": m, "pois": pois, "good": good}
+    # The destination of the walk: the place farther from the first photo (more steps).
+    here = np.array(good[0]["located"])[::2]
+    dest = max(pois, key=lambda p: float(np.linalg.norm(np.array(p["position"])[::2] - here)))
+    return {"map": m, "pois": pois, "good": good, "dest": dest}
 
 
 def _locate(page, scene: Path, q: dict, input_id: str = "#photo") -> None:
@@ -152,7 +158,8 @@ def test_locate_choose_route_swipe_lost_elsewhere(
     first, second = mobile_map["good"][0], mobile_map["good"][1]
     page = _phone(phone_browser)
     page.goto(f"{svc_stack.base_url}/app/?map={mobile_map['map']}")
-    page.wait_for_selector("#places button[data-poi='m-desk']", state="attached")
+    dest = mobile_map["dest"]
+    page.wait_for_selector(f"#places button[data-poi='{dest['id']}']", state="attached")
     assert _screen(page) == "locate"
     _shot(page, "01_start")
 
@@ -167,14 +174,14 @@ def test_locate_choose_route_swipe_lost_elsewhere(
     _shot(page, "02_located")
 
     # Destination: search the named places.
-    page.fill("#place-search", "lock")
+    page.fill("#place-search", dest["name"][:4].lower())
     names = page.locator("#places button").all_inner_texts()
-    assert len(names) == 1 and names[0].startswith("Lockers"), names
+    assert len(names) == 1 and names[0].startswith(dest["name"]), names
     _shot(page, "03_destination_search")
-    page.click("#places button[data-poi='m-desk']")
+    page.click(f"#places button[data-poi='{dest['id']}']")
     page.wait_for_selector("#screen-route:not([hidden])")
     _wait_idle(page)
-    assert page.inner_text("#dest-name") == "Lockers"
+    assert page.inner_text("#dest-name") == dest["name"]
     steps = page.locator("#steps li.step")
     n = steps.count()
     assert n >= 2
@@ -226,7 +233,7 @@ def test_locate_choose_route_swipe_lost_elsewhere(
         "() => /^Found you again/.test(document.getElementById('status').textContent)",
         timeout=120_000,
     )
-    assert _screen(page) == "route" and page.inner_text("#dest-name") == "Lockers"
+    assert _screen(page) == "route" and page.inner_text("#dest-name") == dest["name"]
     start2 = _xz(page.get_attribute("#screen-route", "data-from"))
     assert np.linalg.norm(start2 - np.array(second["position"])[::2]) < 0.5
     assert np.linalg.norm(start2 - start) > 0.1
@@ -369,7 +376,7 @@ def test_accessible_labels_contrast_focus_and_installable(
             page.wait_for_selector("#screen-here:not([hidden])", timeout=120_000)
             _wait_idle(page)
         if screen == "route":
-            page.click("#places button[data-poi='m-desk']")
+            page.click(f"#places button[data-poi='{mobile_map['dest']['id']}']")
             page.wait_for_selector("#screen-route:not([hidden])")
             _wait_idle(page)
         unnamed = [c for c in page.evaluate(_NAMES_JS) if not c["name"]]
