@@ -307,6 +307,9 @@ def test_failed_and_slow_requests_say_so(phone_browser, svc_stack, mobile_map, s
     page.goto(f"{base}/app/?map=no-such-map")
     page.wait_for_selector("#status[data-kind='error']")
     assert "no map “no-such-map”" in page.inner_text("#status")
+    # Nothing to locate against; the maps there are are offered instead.
+    assert page.is_hidden("#locate") and page.is_visible("#map")
+    page.wait_for_selector(f"#map option[value='{mobile_map['map']}']", state="attached")
     _shot(page, "11_unknown_map")
 
     # The connection drops while the photo goes up: a clear message and a retry that works.

@@ -98,6 +98,7 @@ function dist2d(a: Vec3, b: Vec3): number {
 
 async function loadMap(map: string): Promise<void> {
   state.map = map;
+  document.body.dataset.map = map;
   state.here = null; state.dest = null; state.route = null;
   setStatus("Loading the map…", "busy");
   try {
@@ -455,7 +456,12 @@ async function start(): Promise<void> {
     return;
   }
   if (want !== null && !maps.includes(want)) {
-    setStatus(`There is no map “${want}” here. Check the link you were given.`, "error");
+    // Offer the maps there are rather than a dead end; nothing can be located meanwhile.
+    const pick = new Option("Building…", "", true, true);
+    pick.disabled = true;
+    mapSel.replaceChildren(pick, ...maps.map((m) => new Option(m, m)));
+    $("map-pick").hidden = false;
+    setStatus(`There is no map “${want}” here. Check the link you were given, or choose a building at the top right.`, "error");
     return;
   }
   const map = want ?? maps[0];
