@@ -3,6 +3,6 @@
 - services.api: photo-set uploads, jobs, maps, POIs, exports
 - services.localize: where a photo was taken
 - services.route: routes, instruction images, minimaps
-- services.dashboard: the operator dashboard and the mobile page
+- services.dashboard: the operator dashboard (the mobile client is web/, at /app/)
 - services.gateway: all of them behind one address (`indoornav serve`)
 """

@@ -84,58 +84,6 @@ def test_dashboard_follows_the_build_and_draws_the_map(browser, svc_stack, svc_b
     page.close()
 
 
-def test_mobile_page_localises_and_guides(browser, svc_stack, svc_built_map, small_scene):
-    """The mobile page: a photo -> where am I -> a destination -> steps with photos."""
-    import json
-
-    import httpx
-    from shapely.geometry import shape
-
-    fp = httpx.get(f"{svc_stack.base_url}/v1/maps/small/floorplan.geojson", timeout=30).json()
-    walkable = [shape(f["geometry"]) for f in fp["features"]
-                if f["properties"]["kind"] == "walkable"][0]  # fmt: skip
-    free = walkable.buffer(-0.4)
-    goal = max(getattr(free, "geoms", [free]), key=lambda g: g.area).representative_point()
-    poi = {"id": "reading", "name": "Reading area", "position": [goal.x, 0.0, goal.y]}
-    r = httpx.post(f"{svc_stack.base_url}/v1/maps/small/pois", json=poi, timeout=30)
-    assert r.status_code == 201
-
-    page = browser.new_page(viewport={"width": 420, "height": 900})
-    page.goto(f"{svc_stack.base_url}/app/?map=small")
-    page.wait_for_selector("#dest option[value='reading']", state="attached")
-    queries = json.loads((small_scene / "ground_truth" / "queries.json").read_text())
-    guided = False
-    for q in [q for q in queries if q["variant"] in ("mapping", "lighting")]:
-        page.set_input_files("#photo", str(small_scene / "queries" / q["name"]))
-        page.click("#locate")
-        page.wait_for_function(
-            "() => /^(You are|Not found)/.test(document.getElementById('where').textContent)"
-        )
-        assert page.inner_text("#where").startswith("You are"), page.inner_text("#where")
-        page.select_option("#dest", "reading")
-        page.click("#go")
-        page.wait_for_function(
-            "() => document.querySelectorAll('#steps li').length > 0 || "
-            "document.querySelector('#summary .err') !== null"
-        )
-        if page.query_selector_all("#steps li"):
-            guided = True
-            break
-    assert guided, page.inner_text("#summary")
-    page.wait_for_function(
-        "() => [...document.querySelectorAll('#steps img')].every(i => i.complete) && "
-        "document.getElementById('minimap').complete"
-    )
-    broken = page.evaluate(
-        "() => [...document.querySelectorAll('#steps img, #minimap')]"
-        ".filter(i => !i.hidden && i.naturalWidth === 0).length"
-    )
-    assert broken == 0
-    assert "arrived" in page.inner_text("#steps").lower()
-    page.screenshot(path=ARTIFACTS / "mobile_route.png", full_page=True)
-    page.close()
-
-
 def test_dashboard_shows_why_a_job_failed(browser, svc_stack):
     r = svc_stack.upload("broken", [("0001.jpg", b"\xff\xd8\xff not a photo")])
     assert r.status_code == 202, r.text

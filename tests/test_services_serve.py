@@ -49,7 +49,9 @@ def test_serve_starts_everything_and_stops_it(tmp_path):
             time.sleep(0.3)
         base = f"http://127.0.0.1:{port}"
         assert "operator dashboard" in httpx.get(base + "/dashboard/").text
-        assert httpx.get(base + "/app/").status_code == 200
+        # The mobile client (web/) is served when it was built (scripts/setup.sh builds it).
+        built = (ROOT / "web" / "dist" / "index.html").exists()
+        assert httpx.get(base + "/app/").status_code == (200 if built else 503)
         assert httpx.get(base + "/v1/maps").json() == {"maps": []}
         text = err.read_text()
         redis_port = int(re.search(r"launched redis at redis://127.0.0.1:(\d+)", text)[1])

@@ -1,7 +1,8 @@
-"""The operator dashboard (jobs, one job live, one map's quality) and the mobile page.
+"""The operator dashboard: jobs, one job live, one map's quality.
 
 The pages are static HTML + JavaScript that read the JSON API; this service adds only
-what the pages need beyond it: the top view of a map version.
+what the pages need beyond it: the top view of a map version. (The mobile client is
+web/, served at /app/ by the gateway.)
 """
 
 from __future__ import annotations
@@ -39,17 +40,11 @@ def _page(name: str):
 router.add_api_route("/dashboard/", _page("dashboard.html"), include_in_schema=False)
 router.add_api_route("/dashboard/jobs/{job_id}", _page("dashboard.html"), include_in_schema=False)
 router.add_api_route("/dashboard/maps/{map_id}", _page("dashboard.html"), include_in_schema=False)
-router.add_api_route("/app/", _page("mobile.html"), include_in_schema=False)
 
 
 @router.get("/dashboard", include_in_schema=False)
 def dashboard_slash() -> RedirectResponse:
     return RedirectResponse("/dashboard/")
-
-
-@router.get("/app", include_in_schema=False)
-def app_slash() -> RedirectResponse:
-    return RedirectResponse("/app/")
 
 
 def create_app() -> FastAPI:
