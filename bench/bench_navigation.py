@@ -202,7 +202,7 @@ def main() -> int:
 
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    bundle = out_dir / "bundle"
+    bundle = ROOT / "data" / "navbench" / scene.name  # git-ignored: artefacts are MBs
     pois = scene_pois(boxes, true_walk, centers[0, [0, 2]])
     report = build_navigation(bundle, points=points, camera_centers=centers, views=views,
                               pois=pois, params=params)  # fmt: skip
