@@ -289,6 +289,13 @@ def part_datasets(work):
     return rows
 
 
+def save(results: dict, out: Path) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(out)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -317,11 +324,18 @@ def main() -> int:
                 results["features"] = part_features(scene, work, truth)
                 print(table(results["features"], MAIN_COLS))
             elif part == "scaling":
-                sizes = [int(x) for x in args.sizes.split(",")]
-                results["scaling"] = part_scaling(scene, work, truth, sizes)
+                # one size at a time, saved as it ends; rows of other sizes from an earlier
+                # run are kept
+                for n in [int(x) for x in args.sizes.split(",")]:
+                    row = part_scaling(scene, work, truth, [n])[0]
+                    rows = [x for x in results.get("scaling", []) if x["photos"] != row["photos"]]
+                    results["scaling"] = sorted(rows + [row], key=lambda x: x["photos"])
+                    save(results, out)
                 print(table(results["scaling"], MAIN_COLS))
             elif part == "pairs":
-                same = [x for x in results.get("scaling", []) if x["photos"] == 150]
+                same = [
+                    x for x in results.get("scaling", []) if x["photos"] == min(150, len(truth))
+                ]
                 results["pairs"] = part_pairs(scene, work, truth, default_row=(same or [None])[0])
                 print(table(results["pairs"], MAIN_COLS))
             elif part == "mapper":
@@ -342,10 +356,7 @@ def main() -> int:
                 print(table(results["datasets"], MAIN_COLS))
             else:
                 raise SystemExit(f"unknown part {part!r}")
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(results, indent=2))
-            tmp.replace(out)
+            save(results, out)
     finally:
         parallel.shutdown()
         shutil.rmtree(work, ignore_errors=True)
