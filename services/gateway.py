@@ -68,7 +68,7 @@ def create_app() -> FastAPI:
         "localisation, routes, and the operator dashboard (/dashboard/).",
         lifespan=lifespan,
     )
-    # Before the dashboard's routes, which still hold the first mobile page at /app/.
+    # The mobile client at /app/ (and /app redirected there by the mount).
     _mount_mobile(app)
     # Grouped by service, as they would run apart.
     app.include_router(localize_router)
