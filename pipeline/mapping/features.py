@@ -20,9 +20,9 @@ from pipeline import parallel
 
 @dataclass(frozen=True)
 class FeatureOptions:
-    # Defaults chosen by measurement on the rendered scene (bench/bench_mapping.py,
-    # docs/map_bundle.md): matching time grows with the square of the feature count, and
-    # beyond these values the registered ratio did not improve.
+    # Matching time grows with the square of the feature count. 2048 at <= 1024 px keeps a
+    # pair at ~25 ms on one idle core (measured on the TUM photos); the sweep that should
+    # settle it (bench_mapping.py --parts features) has not been run to its end yet.
     max_long_side: int = 1024
     max_num_features: int = 2048
     # SIFT's default peak threshold drops weak features in low-texture rooms; a lower one
