@@ -24,11 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import statistics
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script from anywhere: pipeline is importable
 PARALLEL = ("features", "retrieval", "matching", "localization_index", "bundle")
 SERIAL = ("mapping", "merging", "georeferencing")
 
@@ -66,14 +68,29 @@ def load(path: Path) -> Measured:
     )
 
 
+def median_by_size(ms: list[Measured]) -> dict[int, Measured]:
+    """Reports of the same photo count folded into one: the median of each stage."""
+    out: dict[int, Measured] = {}
+    for n in sorted({m.photos for m in ms}):
+        group = [m for m in ms if m.photos == n]
+        stages = {k for m in group for k in m.cpu_s}
+        out[n] = Measured(
+            source=f"median of {len(group)}",
+            photos=n,
+            registered=None,
+            pairs=int(statistics.median(m.pairs for m in group)),
+            ray_cpus=group[0].ray_cpus,
+            wall_s={k: statistics.median(m.wall_s.get(k, 0.0) for m in group) for k in stages},
+            cpu_s={k: statistics.median(m.cpu_s.get(k, 0.0) for m in group) for k in stages},
+        )
+    return out
+
+
 def extrapolate(
     ms: list[Measured], photos: int, cores: int, driver_cores: int, exponent: float | None
 ) -> dict:
-    ms = sorted(ms, key=lambda m: m.photos)
-    big = ms[-1]
-    sizes = {}
-    for m in ms:
-        sizes[m.photos] = m
+    sizes = median_by_size(ms)
+    big = sizes[max(sizes)]
     if exponent is None:
         if len(sizes) < 2:
             raise SystemExit("one report size only: give --mapping-exponent")
@@ -82,7 +99,15 @@ def extrapolate(
         exponent = math.log(t2 / t1) / math.log(n2 / n1)
     serial_big = sum(big.cpu_s.get(s, 0.0) for s in SERIAL)
     scale = photos / big.photos
-    par_cpu = sum(big.cpu_s.get(s, 0.0) for s in PARALLEL) * scale
+    # A small set's capture-order window is cut short at its ends; a mall's photos each
+    # get the whole window plus k retrieval partners, so matching is scaled per pair.
+    from pipeline.mapping.pairs import PairOptions
+
+    po = PairOptions()
+    pairs_per_photo = max(big.pairs / big.photos, po.window + po.retrieval_k)
+    match_cpu = big.cpu_s.get("matching", 0.0) / max(1, big.pairs) * pairs_per_photo * photos
+    par_cpu = sum(big.cpu_s.get(s, 0.0) for s in PARALLEL if s != "matching") * scale
+    par_cpu += match_cpu
     ser_cpu = serial_big * scale**exponent
     # Ray tasks divide over every core of the cluster. The mapper's threads use the driver
     # host only, and only partly (bundle adjustment is threaded, registration and
@@ -92,6 +117,8 @@ def extrapolate(
         "cores": cores,
         "driver_cores": driver_cores,
         "mapping_exponent": round(exponent, 3),
+        "pairs_per_photo": round(pairs_per_photo, 1),
+        "matching_cpu_h": round(match_cpu / 3600, 2),
         "parallel_cpu_h": round(par_cpu / 3600, 2),
         "wall_h_parallel_stages": round(par_cpu / cores / 3600, 2),
         "mapper_cpu_h_one_model": round(ser_cpu / 3600, 2),
@@ -117,7 +144,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--photos", type=int, default=10_000)
     ap.add_argument("--cores", type=int, default=64, help="Ray CPUs of the cluster")
     ap.add_argument("--driver-cores", type=int, default=16, help="cores of a worker host")
-    ap.add_argument("--mapping-exponent", type=float, default=None)
+    ap.add_argument(
+        "--mapping-exponent",
+        type=float,
+        nargs="*",
+        default=None,
+        help="the mapper's growth n^b (fitted when reports of two sizes are given)",
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "deploy_sizing.json")
     args = ap.parse_args(argv)
     ms = [load(p) for p in args.reports]
@@ -133,10 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{'wall s per photo':<20}" + "".join(f"{m.wall_s['total'] / m.photos:>13.3f}" for m in ms)
     )
-    ext = extrapolate(ms, args.photos, args.cores, args.driver_cores, args.mapping_exponent)
-    print(f"\nextrapolated to {args.photos} photos, {args.cores} Ray cores:")
-    for k, v in ext.items():
-        print(f"  {k:<28} {v}")
+    exts = [
+        extrapolate(ms, args.photos, args.cores, args.driver_cores, b)
+        for b in (args.mapping_exponent or [None])
+    ]
+    for ext in exts:
+        print(f"\nextrapolated to {args.photos} photos, {args.cores} Ray cores:")
+        for k, v in ext.items():
+            print(f"  {k:<28} {v}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(
         json.dumps(
@@ -150,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                     }
                     for m in ms
                 ],
-                "extrapolation": ext,
+                "extrapolation": exts,
                 "note": "CPU seconds from build reports; 2-core machine shared with other work",
             },
             indent=2,
