@@ -385,6 +385,9 @@ def merge_fragments(
     """Re-match across fragment boundaries and continue the largest model (merge.py).
     `candidates`: the photos that should be in the model (default: all)."""
     want = set(names) if candidates is None else candidates
+    # COLMAP lets models overlap (max_model_overlap): one whose photos are in the main model
+    # already is no fragment
+    models = _drop_covered(models)
     report = MergeReport(
         fragments_before=len(models),
         fragments_after=len(models),
