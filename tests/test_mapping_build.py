@@ -233,7 +233,7 @@ def test_virtual_gallery_camera_centres_match_ground_truth(ray_running, tmp_path
     for name, p in photos:
         _link(p, d / name)
     s = build_map(d, tmp_path / "gallery", options=BuildOptions(localization_index=False))
-    assert s.photos_registered >= 10
+    assert s.photos_registered >= 10 and s.fragments == 1
     c = camera_centres(mapbundle.load(s.bundle_dir).reconstruction())
     names = sorted(c)
     T = umeyama(np.array([c[n] for n in names]), np.array([truth[n] for n in names]))
