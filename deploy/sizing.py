@@ -138,6 +138,37 @@ def extrapolate(
     return out
 
 
+def wall_exponent(paths: list[Path]) -> dict:
+    """The mapper's exponent from wall times alone (reports without CPU times, or runs on
+    a loaded machine): each run's mapping wall time is divided by its matching wall time
+    per pair, a stage whose CPU cost per pair is constant (0.102 s, +-1% over four runs),
+    so it gauges how much of the machine the run had. Medians per photo count, then
+    b = log(ratio of medians) / log(ratio of photo counts) of the two largest sizes."""
+    per_size: dict[int, list[float]] = {}
+    for path in paths:
+        r = json.loads(path.read_text())
+        if "mall" in r:
+            r = r["mall"]["report"]
+        t = r["timings_s"]
+        gauge = t["matching"] / r["pairs_matched"]
+        mapper = t["mapping"] + t.get("merging", 0.0)
+        per_size.setdefault(int(r["photos_given"]), []).append(mapper / gauge)
+    if len(per_size) < 2:
+        raise SystemExit("--wall-reports needs reports of two photo counts")
+    (n1, v1), (n2, v2) = sorted(per_size.items())[-2:]
+    m1, m2 = statistics.median(v1), statistics.median(v2)
+    return {
+        "sizes": [n1, n2],
+        "runs": [len(v1), len(v2)],
+        "normalised_mapper": [round(m1, 1), round(m2, 1)],
+        "exponent": round(math.log(m2 / m1) / math.log(n2 / n1), 3),
+        "exponent_range": [
+            round(math.log(min(v2) / max(v1)) / math.log(n2 / n1), 3),
+            round(math.log(max(v2) / min(v1)) / math.log(n2 / n1), 3),
+        ],
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("reports", nargs="+", type=Path)
@@ -152,8 +183,18 @@ def main(argv: list[str] | None = None) -> int:
         help="the mapper's growth n^b (fitted when reports of two sizes are given)",
     )
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "deploy_sizing.json")
+    ap.add_argument(
+        "--wall-reports",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="reports of two sizes to fit the mapper's exponent from load-normalised wall times",
+    )
     args = ap.parse_args(argv)
     ms = [load(p) for p in args.reports]
+    fitted = wall_exponent(args.wall_reports) if args.wall_reports else None
+    if fitted:
+        print(f"mapper exponent from wall times: {fitted}")
     stages = [
         s for s in (*PARALLEL[:3], *SERIAL[:2], *PARALLEL[3:]) if any(s in m.cpu_s for m in ms)
     ]
@@ -188,6 +229,7 @@ def main(argv: list[str] | None = None) -> int:
                     for m in ms
                 ],
                 "extrapolation": exts,
+                "mapper_exponent_from_wall_times": fitted,
                 "note": "CPU seconds from build reports; 2-core machine shared with other work",
             },
             indent=2,
