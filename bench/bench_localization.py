@@ -230,6 +230,7 @@ def main() -> int:
     ap.add_argument("--sizes", default="75,150,300", help="map sizes (photos) for scaling")
     ap.add_argument("--gallery", default=str(ROOT.parent / "shared/datasets/virtual-gallery"))
     ap.add_argument("--clients", type=int, default=4)
+    ap.add_argument("--map-note", default="", help="how the given bundle was made (recorded)")
     ap.add_argument("--no-alternatives", action="store_true", help="skip the other designs")
     ap.add_argument(
         "--refmap",
@@ -242,7 +243,11 @@ def main() -> int:
     scene = Path(args.scene)
     config = LocalizerConfig()
     result: dict = {
-        "machine": {"cores": os.cpu_count(), "python": platform.python_version()},
+        "machine": {
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_at_start": [round(v, 2) for v in os.getloadavg()],
+        },
         "note": "measured on a 2-core machine shared with other agents' work",
         "config": {
             "top_k": config.top_k,
@@ -343,6 +348,7 @@ def main() -> int:
             )
         result["virtual_gallery"] = g
 
+    result["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")

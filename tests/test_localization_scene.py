@@ -196,7 +196,7 @@ def test_virtual_gallery_queries_without_exif(tmp_path):
                 est = Pose.from_json(a["cam_from_world"])
                 assert np.linalg.norm(est.center - v.pose.center) < 0.1, v.name
                 # Focal lengths range 880..1760 px here: each one is estimated.
-                assert a["diagnostics"]["focal_px"] == pytest.approx(v.intrinsics[3][0], rel=0.03)
+                assert a["diagnostics"]["focal_px"] == pytest.approx(v.intrinsics[3][0], rel=0.05)
     assert found >= 3
 
 

@@ -27,10 +27,10 @@ import numpy as np
 from pipeline.localization.index import index_folder
 from pipeline.localization.matching import Matches, MatchOptions, merge, merge_top_two
 from pipeline.localization.pool import (
+    Extracted,
     MatcherPool,
     w_extract_safe,
     w_match,
-    w_match_direct,
     w_match_union,
 )
 from pipeline.localization.pose import PoseOptions, best_pose, camera_hypotheses, sanity_reason
@@ -50,6 +50,8 @@ class LocalizerConfig:
     # keypoints, photos split over the workers (neighbouring photos share most points,
     # so this compares the same points several times).
     matching: str = "points"
+    # When the candidates give no pose, match once more against every 3D point.
+    fallback_direct: bool = True
     max_side: int = DEFAULT_MAX_SIDE
     max_features: int = DEFAULT_MAX_FEATURES
     first_octave: int = 0
@@ -185,6 +187,13 @@ class Localizer:
         finally:
             st.release()
 
+    def _match_all(self, pool: MatcherPool, desc: np.ndarray) -> tuple[Matches, float]:
+        """Direct matching against every 3D point of the map, split over the workers."""
+        n = pool.workers
+        futs = [pool.submit(w_match_union, desc, None, j, n) for j in range(n)]
+        tops = [f.result() for f in futs]
+        return merge_top_two([t for t, _ in tops], self.config.match), max(ms for _, ms in tops)
+
     def _localize(
         self, st: _MapState, pool: MatcherPool, image_bytes: bytes, name: str | None
     ) -> dict:
@@ -207,18 +216,40 @@ class Localizer:
             raise ex
         t_ex = time.perf_counter()
         stages.update(ex.timings_ms)
-        inner = sum(ex.timings_ms.values())
+        stages["queue_ipc"] = (t_ex - t0) * 1e3 - sum(ex.timings_ms.values())
         feats = ex.features
         diag["features"] = len(feats.descriptors)
         diag["focal_prior"] = feats.prior.source
         if len(feats.descriptors) < MIN_QUERY_FEATURES:
-            stages["queue_ipc"] = (t_ex - t0) * 1e3 - inner
             return answer(False, reason=f"too little texture ({len(feats.descriptors)} features)")
 
-        # Matching, fanned out over the workers.
+        direct = cfg.retrieval == "direct"
+        found, kw = self._match_and_pose(st, pool, ex, direct, stages, diag, "")
+        if not found and not direct and cfg.fallback_direct and kw.pop("_retry", False):
+            # The candidates did not hold the photo's place (blur and novel views defeat
+            # global descriptors more than local matching): match against every point.
+            diag["first_pass"] = kw.get("reason")
+            found, kw = self._match_and_pose(st, pool, ex, True, stages, diag, "fallback_")
+        kw.pop("_retry", None)
+        return answer(found, **kw)
+
+    def _match_and_pose(
+        self,
+        st: _MapState,
+        pool: MatcherPool,
+        ex: Extracted,
+        direct: bool,
+        stages: dict,
+        diag: dict,
+        prefix: str,
+    ) -> tuple[bool, dict]:
+        """Matching (fanned out over the workers), pose and acceptance: (found, answer
+        fields). `_retry` marks a failure that matching against more points may fix."""
+        cfg = self.config
+        feats = ex.features
         t_m0 = time.perf_counter()
-        if cfg.retrieval == "direct":
-            parts = [pool.submit(w_match_direct, feats.descriptors, cfg.match).result()]
+        if direct:
+            parts = [self._match_all(pool, feats.descriptors)]
         else:
             cands = [i for i, _ in ex.candidates]
             diag["candidates"] = [st.names[i] for i in cands]
@@ -237,41 +268,45 @@ class Localizer:
                 parts = [f.result() for f in futs]
         t_m1 = time.perf_counter()
         matches: Matches = merge([p for p, _ in parts])
-        stages["match"] = max((ms for _, ms in parts), default=0.0)
-        stages["queue_ipc"] = (t_ex - t0) * 1e3 - inner + (t_m1 - t_m0) * 1e3 - stages["match"]
-        diag["correspondences"] = len(matches.query_idx)
+        stages[prefix + "match"] = max((ms for _, ms in parts), default=0.0)
+        stages["queue_ipc"] += (t_m1 - t_m0) * 1e3 - stages[prefix + "match"]
+        diag[prefix + "correspondences"] = len(matches.query_idx)
         if len(matches.query_idx) < cfg.pose.min_inliers:
-            stages["merge"] = (time.perf_counter() - t_m1) * 1e3
-            return answer(False, reason=f"no matching map photo ({len(matches.query_idx)} matches)")
+            stages[prefix + "merge"] = (time.perf_counter() - t_m1) * 1e3
+            n_m = len(matches.query_idx)
+            return False, {"reason": f"no matching map photo ({n_m} matches)", "_retry": True}
         t_p0 = time.perf_counter()
-        stages["merge"] = (t_p0 - t_m1) * 1e3
+        stages[prefix + "merge"] = (t_p0 - t_m1) * 1e3
         p2d = feats.keypoints[matches.query_idx]
         p3d = st.points[matches.point_idx]
         hyps = camera_hypotheses(feats.prior, feats.width, feats.height, st.cameras)
         res, why = best_pose(p2d, p3d, hyps, cfg.pose, feats.scale, feats.width, feats.height)
-        stages["pose"] = (time.perf_counter() - t_p0) * 1e3
+        stages[prefix + "pose"] = (time.perf_counter() - t_p0) * 1e3
         if res is None:
-            return answer(False, reason=why)
+            return False, {"reason": why, "_retry": why == "no pose found"}
         diag.update(
             inlier_ratio=round(res.inlier_ratio, 3),
             focal_px=round(res.focal_px, 1),
             focal_source=res.focal_source,
         )
         if res.inliers < cfg.pose.min_inliers:
-            return answer(False, reason=f"too few inliers ({res.inliers})", inliers=res.inliers)
+            return False, {
+                "reason": f"too few inliers ({res.inliers})",
+                "inliers": res.inliers,
+                "_retry": True,
+            }
         if res.inlier_ratio < cfg.pose.min_inlier_ratio:
-            return answer(
-                False,
-                reason=f"inlier ratio too low ({res.inlier_ratio:.2f})",
-                inliers=res.inliers,
-            )
+            return False, {
+                "reason": f"inlier ratio too low ({res.inlier_ratio:.2f})",
+                "inliers": res.inliers,
+                "_retry": True,
+            }
         bad = sanity_reason(res.pose, st.bounds, cfg.pose)
         if bad:
-            return answer(False, reason=bad, inliers=res.inliers)
-        return answer(
-            True,
-            position=[round(float(v), 4) for v in res.pose.center],
-            cam_from_world=res.pose.to_json(),
-            heading_deg=round(res.pose.heading_deg, 2),
-            inliers=res.inliers,
-        )
+            return False, {"reason": bad, "inliers": res.inliers}
+        return True, {
+            "position": [round(float(v), 4) for v in res.pose.center],
+            "cam_from_world": res.pose.to_json(),
+            "heading_deg": round(res.pose.heading_deg, 2),
+            "inliers": res.inliers,
+        }

@@ -89,11 +89,15 @@ def w_match(desc_u8: np.ndarray, images: list[int], opts: MatchOptions) -> tuple
 
 
 def w_match_union(
-    desc_u8: np.ndarray, images: list[int], part: int, parts: int
+    desc_u8: np.ndarray, images: list[int] | None, part: int, parts: int
 ) -> tuple[TopTwo, float]:
-    """This worker's share (every `parts`-th point) of the candidates' points."""
+    """This worker's share (every `parts`-th point) of the candidates' points; every
+    point of the map when `images` is None (direct matching)."""
     t0 = time.perf_counter()
-    pts = candidate_points(_index(), images)[part::parts]
+    if images is None:
+        pts = np.arange(len(_index().points), dtype=np.int64)[part::parts]
+    else:
+        pts = candidate_points(_index(), images)[part::parts]
     tt = top_two(_index(), desc_u8, pts)
     return tt, (time.perf_counter() - t0) * 1e3
 
