@@ -67,6 +67,11 @@ class FloorplanParams:
     # `density_radius_m` in plan to count.
     density_radius_m: float = 0.5
     min_neighbors: int = 1
+    # Camera centres farther than this outside the cloud's 1-99 percentile box are wrong
+    # registrations and ignored (m).
+    camera_margin_m: float = 1.0
+    # Points farther than this from every camera centre, in plan, are dropped (m).
+    max_view_m: float = 10.0
     # Plan grid for clustering (m): points are binned first so that a dense cloud does not
     # produce millions of neighbour pairs.
     grid_m: float = 0.05
@@ -305,7 +310,20 @@ def build_floorplan(
     points = points[np.isfinite(points).all(axis=1)]
     stats: dict = {"points_in": int(len(points))}
 
+    # A photo registered with a wrong pose (a structure-less fallback can place one
+    # kilometres away) is no photographer: cameras outside the bulk of the cloud go.
+    lo, hi = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
+    sane = np.all((cams >= lo - p.camera_margin_m) & (cams <= hi + p.camera_margin_m), axis=1)
+    stats["cameras_dropped"] = int((~sane).sum())
+    cams = cams[sane]
+    if len(cams) == 0:
+        raise FloorplanError("no camera position lies within the point cloud")
     keep = _remove_outliers(points, p)
+    # Far from every photographer a point is a wrong match (some land hundreds of metres
+    # away, in groups the neighbour test keeps); one would blow up the room outline.
+    far = cKDTree(cams[:, [0, 2]]).query(points[:, [0, 2]])[0] > p.max_view_m
+    stats["far_removed"] = int((far & keep).sum())
+    keep &= ~far
     stats["outliers_removed"] = int((~keep).sum())
     points = points[keep]
     # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
