@@ -122,14 +122,11 @@ def scratch_dir(prefix: str) -> Path:
     return Path(tempfile.mkdtemp(dir=root, prefix=prefix))
 
 
-def _build(args) -> int:
+def checked_inputs(args) -> str:
+    """The map id of a build or grow command, once the id, the photo directory and the GCP
+    file (when given) are checked; bad ones are a UserError."""
     from contracts.schemas import check_map_id
-    from contracts.settings import get_settings
-    from contracts.storage import open_store
     from indoornav.cli import UserError
-    from pipeline import mapbundle
-    from pipeline.mapping import build_map
-    from pipeline.mapping.build import BuildError
 
     try:
         map_id = check_map_id(args.map_id)
@@ -139,6 +136,18 @@ def _build(args) -> int:
         raise UserError(f"photo directory not found: {args.photos_dir}")
     if args.gcp and not Path(args.gcp).is_file():
         raise UserError(f"GCP file not found: {args.gcp}")
+    return map_id
+
+
+def _build(args) -> int:
+    from contracts.settings import get_settings
+    from contracts.storage import open_store
+    from indoornav.cli import UserError
+    from pipeline import mapbundle
+    from pipeline.mapping import build_map
+    from pipeline.mapping.build import BuildError
+
+    map_id = checked_inputs(args)
     options = build_options(args)
     work = scratch_dir(f"build-{map_id}-")
     progress = StderrProgress()

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import shutil
 from dataclasses import replace
-from pathlib import Path
 
 from indoornav.commands.build import (
     StderrProgress,
     add_build_options,
     build_options,
+    checked_inputs,
     print_summary,
     scratch_dir,
 )
@@ -27,7 +27,6 @@ def register(sub) -> None:
 
 
 def _grow(args) -> int:
-    from contracts.schemas import check_map_id
     from contracts.settings import get_settings
     from contracts.storage import NotFound, open_store
     from indoornav.cli import UserError
@@ -36,12 +35,7 @@ def _grow(args) -> int:
     from pipeline.mapping.build import BuildError
     from pipeline.mapping.grow import GrowOptions
 
-    try:
-        map_id = check_map_id(args.map_id)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    if not Path(args.photos_dir).is_dir():
-        raise UserError(f"photo directory not found: {args.photos_dir}")
+    map_id = checked_inputs(args)
     store = open_store(get_settings())
     base_version = mapbundle.current(store, map_id)
     if base_version is None:
