@@ -6,7 +6,11 @@ setup:
 demo: setup
 	RAY_AUTH_MODE=disabled .venv/bin/indoornav demo
 
-test:
+# A fresh checkout gets set up first, so `make test` alone works on a new machine.
+.venv/bin/python:
+	./scripts/setup.sh
+
+test: .venv/bin/python
 	./scripts/test.sh
 
 lint:
