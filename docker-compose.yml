@@ -26,6 +26,13 @@ x-indoornav-env: &indoornav-env
   INDOORNAV_QUEUE_NAME: ${INDOORNAV_QUEUE_NAME:-indoornav}
   INDOORNAV_JOB_VISIBILITY_TIMEOUT_S: ${INDOORNAV_JOB_VISIBILITY_TIMEOUT_S:-14400}
   INDOORNAV_VERSION_POLL_S: ${INDOORNAV_VERSION_POLL_S:-1.0}
+  # Production: every process refuses to start on missing, default or placeholder secrets.
+  INDOORNAV_ENV: production
+  INDOORNAV_UPLOAD_TOKEN: ${INDOORNAV_UPLOAD_TOKEN:?set INDOORNAV_UPLOAD_TOKEN in .env}
+  INDOORNAV_OPERATOR_TOKEN: ${INDOORNAV_OPERATOR_TOKEN:?set INDOORNAV_OPERATOR_TOKEN in .env}
+  INDOORNAV_API_KEY: ${INDOORNAV_API_KEY:-}
+  INDOORNAV_CORS_ORIGINS: ${INDOORNAV_CORS_ORIGINS:-}
+  INDOORNAV_LOCALIZE_RATE_PER_MIN: ${INDOORNAV_LOCALIZE_RATE_PER_MIN:-60}
   RAY_AUTH_MODE: disabled
   RAY_USAGE_STATS_ENABLED: "0"
 
@@ -194,7 +201,7 @@ services:
     ports:
       - "${API_PORT:-8001}:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/v1/maps', timeout=5)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
       interval: 10s
       timeout: 8s
       retries: 6

@@ -209,6 +209,8 @@ def main() -> int:
         "RAY_AUTH_MODE": "disabled",
         "INDOORNAV_HOME": str(home),
         "INDOORNAV_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
+        # 8 clients on one address: the per-client limit would measure itself.
+        "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",
     }
     procs: list[subprocess.Popen] = []
     logs = open(home / "bench-processes.log", "ab")  # noqa: SIM115
@@ -232,7 +234,13 @@ def main() -> int:
             stderr=logs))  # fmt: skip
         base = f"http://127.0.0.1:{gport}"
         wait_http(base + "/healthz", procs[-1])
-        client = httpx.Client(base_url=base, timeout=600)
+        from contracts.settings import Settings
+
+        # The operator may upload, read jobs and maps (the embedded development token).
+        token = Settings().operator_token.get_secret_value()
+        client = httpx.Client(
+            base_url=base, timeout=600, headers={"Authorization": f"Bearer {token}"}
+        )
         map_id = "bench-full"
         store = LocalStore(home)
         if mapbundle.current(store, map_id) is None:

@@ -9,6 +9,7 @@ why a job failed in words an operator can read.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -18,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 import redis
 from celery import Celery
 from pydantic import BaseModel
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry
 
 from contracts.schemas import JobKind, JobPublic, LocalizationStats
 
@@ -67,13 +70,31 @@ def make_celery(settings: Settings, main: str = "indoornav") -> Celery:
         task_default_queue=settings.queue_name,
         broker_transport_options={"visibility_timeout": settings.job_visibility_timeout_s},
         broker_connection_retry_on_startup=True,
+        # Sending a job rides out a Redis restart (about 10 s) before the upload says 503.
+        task_publish_retry_policy={
+            "max_retries": 12,
+            "interval_start": 0.1,
+            "interval_step": 0.5,
+            "interval_max": 1.0,
+        },
         worker_hijack_root_logger=False,
     )
     return app
 
 
 def redis_client(settings: Settings) -> redis.Redis:
-    return redis.Redis.from_url(require_redis_url(settings), decode_responses=True)
+    """A client that rides out a Redis restart: a command that meets a dropped connection
+    is retried with back-off for about 10 s before it fails (then QueueUnavailable / 503
+    in a service, a retried task in a worker)."""
+    return redis.Redis.from_url(
+        require_redis_url(settings),
+        decode_responses=True,
+        socket_connect_timeout=2,
+        socket_timeout=10,
+        retry=Retry(ExponentialBackoff(cap=1.0, base=0.05), retries=14),
+        retry_on_error=[redis.ConnectionError, redis.TimeoutError],
+        health_check_interval=15,
+    )
 
 
 class JobRecords:
@@ -90,7 +111,13 @@ class JobRecords:
     def _key(job_id: str) -> str:
         return f"{_PREFIX}:job:{job_id}"
 
-    def create(self, kind: JobKind, map_id: str, job_id: str | None = None) -> JobPublic:
+    def create(
+        self,
+        kind: JobKind,
+        map_id: str,
+        job_id: str | None = None,
+        message: dict[str, Any] | None = None,
+    ) -> JobPublic:
         job_id = job_id or uuid.uuid4().hex
         now = time.time()
         fields = {
@@ -104,6 +131,9 @@ class JobRecords:
             "created_at": repr(now),
             "updated_at": repr(now),
         }
+        if message is not None:
+            # Kept so that an operator can retry the job as it was sent.
+            fields["message"] = json.dumps(message)
         try:
             with self.r.pipeline() as p:
                 p.hset(self._key(job_id), mapping=fields)
@@ -189,6 +219,27 @@ class JobRecords:
         self._set(job_id, state="failed", error=error, finished_at=repr(time.time()))
         self.log(job_id, f"failed: {error}")
 
+    # --- job control (operators) -----------------------------------------------------
+
+    def cancel(self, job_id: str) -> None:
+        """Mark a queued or running job cancelled: a worker drops it when it picks it up,
+        or stops at the next step of a running one, and never publishes it."""
+        self.r.hset(self._key(job_id), "cancelled", "1")
+        self.fail(job_id, "cancelled by an operator")
+
+    def is_cancelled(self, job_id: str) -> bool:
+        return self.r.hget(self._key(job_id), "cancelled") == "1"
+
+    def message(self, job_id: str) -> dict[str, Any] | None:
+        raw = self.r.hget(self._key(job_id), "message")
+        return json.loads(raw) if raw else None
+
+    def requeue(self, job_id: str, why: str) -> None:
+        """A failed (or cancelled) job back to queued, its history kept."""
+        self.r.hdel(self._key(job_id), "cancelled", "error", "finished_at", "result")
+        self._set(job_id, state="queued", stage="queued", progress="0")
+        self.log(job_id, why)
+
 
 class JobQueue:
     """What a service uses to start a job: a record, then the task sent by name."""
@@ -198,15 +249,27 @@ class JobQueue:
         self.records = JobRecords.from_settings(settings)
 
     def submit(self, kind: JobKind, map_id: str, message: BaseModel, job_id: str) -> JobPublic:
-        job = self.records.create(kind, map_id, job_id=job_id)
-        try:
-            self.celery.send_task(
-                TASK_FOR_KIND[kind], args=[message.model_dump(mode="json")], task_id=job_id
-            )
-        except Exception as exc:  # kombu raises its own connection errors
-            self.records.fail(job_id, f"could not enqueue: {exc}")
-            raise QueueUnavailable(f"could not enqueue job: {exc}") from exc
+        body = message.model_dump(mode="json")
+        job = self.records.create(kind, map_id, job_id=job_id, message=body)
+        self._send(kind, body, task_id=job_id)
         return job
+
+    def retry(self, job: JobPublic) -> None:
+        """Send a failed job's message again (a new task id, the same job id: the worker
+        reuses what the earlier attempts finished)."""
+        body = self.records.message(job.job_id)
+        if body is None:
+            raise ValueError(f"job {job.job_id} has no recorded message to send again")
+        self.records.requeue(job.job_id, "retried by an operator")
+        self._send(job.kind, body, task_id=uuid.uuid4().hex)
+
+    def _send(self, kind: str, body: dict[str, Any], task_id: str) -> None:
+        try:
+            self.celery.send_task(TASK_FOR_KIND[kind], args=[body], task_id=task_id)
+        except Exception as exc:  # kombu raises its own connection errors
+            with contextlib.suppress(redis.RedisError):
+                self.records.fail(body["job_id"], f"could not enqueue: {exc}")
+            raise QueueUnavailable(f"could not enqueue job: {exc}") from exc
 
 
 class LocalizationStatsRecorder:

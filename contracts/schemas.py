@@ -7,11 +7,15 @@ messages end in `Message` and are what a worker validates before it does anythin
 from __future__ import annotations
 
 import re
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 Vec3 = tuple[float, float, float]
+# What a client sends: finite (JSON parsers take NaN and Infinity) and within 1000 km of
+# the origin (a map is a building; anything farther is a mistake, not a destination).
+Coord = Annotated[float, Field(allow_inf_nan=False, ge=-1e6, le=1e6)]
+InVec3 = tuple[Coord, Coord, Coord]
 
 # Map ids end up in object keys and URLs: keep them to one safe path segment.
 MAP_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -54,6 +58,14 @@ class JobList(BaseModel):
     jobs: list[JobPublic]
 
 
+class PhotoRefused(BaseModel):
+    """A photo of an upload that was not taken, and why (`status`: its 4xx)."""
+
+    name: str
+    status: int
+    reason: str
+
+
 class PhotosetAccepted(BaseModel):
     """202 answer of POST /v1/maps/{map}/photosets."""
 
@@ -63,6 +75,10 @@ class PhotosetAccepted(BaseModel):
     mode: Literal["build", "grow"]
     photos: int
     job_url: str
+    # Photos not taken (the rest of the set was), and what is odd about the photos
+    # taken but no reason to refuse them (e.g. unreadable EXIF).
+    refused: list[PhotoRefused] = []
+    warnings: list[str] = []
 
 
 class BuildJobMessage(BaseModel):
@@ -76,6 +92,8 @@ class BuildJobMessage(BaseModel):
     photoset_id: str
     photo_keys: list[str] = Field(min_length=1)
     gcp_key: str | None = None
+    # Photos of the upload the API refused (name, status, reason): reported by the job.
+    refused: list[dict[str, Any]] = []
 
     @field_validator("map_id")
     @classmethod
@@ -167,8 +185,8 @@ class RouteEndpoint(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    position: Vec3 | None = None
-    poi: str | None = None
+    position: InVec3 | None = None
+    poi: str | None = Field(None, min_length=1, max_length=200)
 
     @model_validator(mode="after")
     def _one_of(self) -> RouteEndpoint:
@@ -182,7 +200,7 @@ class RouteCreate(BaseModel):
 
     from_: RouteEndpoint = Field(alias="from")
     to: RouteEndpoint
-    heading_deg: float | None = None
+    heading_deg: Coord | None = None
 
 
 InstructionAction = Literal[
@@ -215,7 +233,7 @@ class PoiCreate(BaseModel):
 
     id: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
     name: str = Field(min_length=1, max_length=200)
-    position: Vec3
+    position: InVec3
 
 
 class PoiPublic(PoiCreate):

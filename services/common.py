@@ -162,6 +162,16 @@ LocStatsDep = Annotated[LocalizationStatsRecorder, Depends(get_loc_stats)]
 MapIdDep = Annotated[str, Depends(valid_map_id)]
 
 
+def reset_caches() -> None:
+    """Forget the cached settings, store, queue and versions (tests that change the
+    environment call this before creating an app)."""
+    from services import security
+
+    for f in (get_settings, get_store, get_versions, get_queue, get_records, get_loc_stats):
+        f.cache_clear()
+    security._limiters.clear()
+
+
 def map_exists(store: ObjectStore, map_id: str) -> bool:
     prefix = f"maps/{map_id}/"
     return next(iter(store.list(prefix)), None) is not None

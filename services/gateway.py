@@ -6,8 +6,6 @@ their routers, so one OpenAPI document at /docs describes the whole API.
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
 from pathlib import Path
 
 # pycolmap's logging installs C signal handlers that abort the process on SIGTERM; imported
@@ -24,6 +22,7 @@ from services.dashboard.app import router as dashboard_router
 from services.localize.app import LOCALIZERS
 from services.localize.app import router as localize_router
 from services.route.app import router as route_router
+from services.security import checked_lifespan, install
 
 # The mobile client (web/), built by scripts/setup.sh (npm ci && npm run build in web/).
 WEB_DIST = Path(__file__).resolve().parents[1] / "web" / "dist"
@@ -54,19 +53,14 @@ def _mount_mobile(app: FastAPI) -> None:
         )
 
 
-@asynccontextmanager
-async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    yield
-    LOCALIZERS.close()
-
-
 def create_app() -> FastAPI:
     app = FastAPI(
         title="indoornav",
         version="1",
         description="Indoor navigation from smartphone photos: uploads, jobs, maps, "
         "localisation, routes, and the operator dashboard (/dashboard/).",
-        lifespan=lifespan,
+        # Refuses to start on default secrets outside development; stops the matchers.
+        lifespan=checked_lifespan(on_shutdown=LOCALIZERS.close),
     )
     # The mobile client at /app/ (and /app redirected there by the mount).
     _mount_mobile(app)
@@ -87,7 +81,7 @@ def create_app() -> FastAPI:
         get_records().r.ping()
         return {"status": "ok"}
 
-    return app
+    return install(app)
 
 
 app = create_app()

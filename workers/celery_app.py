@@ -7,9 +7,11 @@ from __future__ import annotations
 import pycolmap  # noqa: F401
 
 from contracts.queue import make_celery
-from contracts.settings import get_settings
+from contracts.settings import get_settings, require_safe_settings
 from workers import tasks
 
+# Outside development a worker refuses to start on the store's default secrets.
+require_safe_settings(get_settings(), role="worker")
 app = make_celery(get_settings(), main="indoornav-worker")
 tasks.register(app)
 # Ray (used by the map build) needs real stdout/stderr file descriptors: Celery's logging

@@ -6,11 +6,13 @@ Every step is idempotent so that a retried or redelivered job is safe:
 - a step that finished leaves a marker (`<step>.done`) and is skipped on the next attempt;
 - a published job leaves `maps/{map}/jobs/{job_id}.json` in the store, and a redelivered
   message of such a job answers with the recorded result instead of publishing again.
+
+A job an operator cancelled is dropped when it is picked up and stops at the next step
+when it is running; it never publishes.
 """
 
 from __future__ import annotations
 
-import io
 import json
 import shutil
 import time
@@ -18,8 +20,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
-
-from PIL import Image, UnidentifiedImageError
 
 from contracts.queue import JobRecords
 from contracts.schemas import BuildJobMessage, NavigationJobMessage
@@ -31,6 +31,10 @@ class JobFailed(Exception):
     """The job cannot succeed (bad input, or the pipeline says no); the text says why."""
 
 
+class JobCancelled(Exception):
+    """An operator cancelled the job; its record already says so."""
+
+
 @dataclass
 class JobContext:
     records: JobRecords
@@ -38,6 +42,11 @@ class JobContext:
 
     def log(self, line: str) -> None:
         self.records.log(self.job_id, line)
+
+    def check_cancelled(self, before: str) -> None:
+        if self.records.is_cancelled(self.job_id):
+            self.log(f"cancelled: stopped before {before}")
+            raise JobCancelled(self.job_id)
 
     def stage(self, name: str, progress: float, line: str | None = None) -> None:
         self.records.progress(self.job_id, name, progress, line)
@@ -78,25 +87,27 @@ def _published_key(map_id: str, job_id: str) -> str:
     return f"maps/{map_id}/jobs/{job_id}.json"
 
 
-def check_photo(data: bytes) -> str | None:
-    """None when the bytes decode as a photo, else why not."""
+def check_photo(data: bytes, max_pixels: int = 60_000_000) -> str | None:
+    """None when the bytes are a photo the pipeline can read, else why not. The header
+    is checked against the pixel limit before anything is decoded (pipeline.imagecheck):
+    a decompression bomb in the store must not take the worker down."""
+    from pipeline.imagecheck import PhotoRejected, inspect_photo
+
     try:
-        with Image.open(io.BytesIO(data)) as im:
-            im.verify()
-        # verify() does not decode pixels: a truncated file passes it, load() does not.
-        with Image.open(io.BytesIO(data)) as im:
-            im.load()
-            if im.width < 16 or im.height < 16:
-                return f"too small ({im.width}x{im.height})"
-    except UnidentifiedImageError:
-        return "not an image (unknown format)"
-    except Exception as exc:
-        return f"not a readable image ({type(exc).__name__}: {exc})"
+        inspect_photo(data, max_pixels=max_pixels)
+    except PhotoRejected as exc:
+        return exc.message
     return None
 
 
 def fetch_photos(
-    store: ObjectStore, keys: list[str], dest: Path, ctx: JobContext, lo: float, hi: float
+    store: ObjectStore,
+    keys: list[str],
+    dest: Path,
+    ctx: JobContext,
+    lo: float,
+    hi: float,
+    max_pixels: int = 60_000_000,
 ) -> tuple[list[Path], list[dict[str, str]]]:
     """Download the photo set (keeping what an earlier attempt got) and check each photo.
 
@@ -111,7 +122,7 @@ def fetch_photos(
         path = dest / name
         # A photo an earlier attempt downloaded is reused (written whole via rename).
         data = path.read_bytes() if path.exists() else store.get_bytes(key)
-        problem = check_photo(data)
+        problem = check_photo(data, max_pixels)
         if problem:
             skipped.append({"name": name, "reason": problem})
             ctx.log(f"skipped {name}: {problem}")
@@ -192,6 +203,7 @@ def _publish(
     store: ObjectStore, map_id: str, bundle: Path, ctx: JobContext, result: dict[str, Any]
 ) -> dict[str, Any]:
     mapbundle = _mapbundle()
+    ctx.check_cancelled("publishing")
     ctx.stage("publish", 0.96, "publishing the map version")
     version = mapbundle.publish(store, map_id, bundle)
     result = {**result, "map_id": map_id, "version": version}
@@ -211,6 +223,7 @@ def _already_published(store: ObjectStore, map_id: str, job_id: str) -> dict[str
 def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict[str, Any]:
     """A build (first photo set, or a rebuild) or a grow (a later set) job."""
     store = open_store(settings)
+    ctx.check_cancelled("starting")
     attempt = ctx.records.start(ctx.job_id)
     ctx.log(f"attempt {attempt}: {msg.mode} of map {msg.map_id} from photo set {msg.photoset_id}")
     done = _already_published(store, msg.map_id, ctx.job_id)
@@ -221,7 +234,13 @@ def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict
 
     mapping = _mapping()
     work = settings.scratch / "jobs" / ctx.job_id
-    photos, skipped = fetch_photos(store, msg.photo_keys, work / "photos", ctx, 0.0, 0.08)
+    photos, skipped = fetch_photos(
+        store, msg.photo_keys, work / "photos", ctx, 0.0, 0.08, settings.max_image_pixels
+    )
+    for r in msg.refused:
+        reason = f"refused at upload: {r.get('reason')}"
+        skipped.append({"name": str(r.get("name")), "reason": reason})
+        ctx.log(f"skipped {r.get('name')}: {reason}")
     if not photos:
         raise JobFailed(
             f"no readable photo in the set ({len(skipped)} skipped as corrupt or not images)"
@@ -233,6 +252,7 @@ def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict
 
     bundle = work / "bundle"
     done_build = _marker(work, "build")
+    ctx.check_cancelled("the build")
     if done_build.exists():
         summary = json.loads(done_build.read_text())
         ctx.stage("build", 0.8, "map already built by an earlier attempt")
@@ -244,6 +264,7 @@ def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict
             summary = _grow(mapping, store, photos, gcp, bundle, work, msg, ctx)
         done_build.write_text(json.dumps(summary, default=str))
 
+    ctx.check_cancelled("the navigation")
     nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
     result = {
         "mode": msg.mode,
@@ -347,6 +368,7 @@ def run_navigation(
 ) -> dict[str, Any]:
     """Rebuild the navigation artefacts of a version and publish the result as a new one."""
     store = open_store(settings)
+    ctx.check_cancelled("starting")
     attempt = ctx.records.start(ctx.job_id)
     ctx.log(f"attempt {attempt}: navigation of map {msg.map_id}")
     done = _already_published(store, msg.map_id, ctx.job_id)

@@ -46,6 +46,8 @@ def _run(task: Task, message: dict[str, Any], schema: type[BaseModel], handler) 
     ctx = handlers.JobContext(records=records, job_id=job_id)
     try:
         handler(msg, ctx, settings)
+    except handlers.JobCancelled:
+        log.info("job %s cancelled", job_id)
     except handlers.JobFailed as exc:
         records.fail(job_id, str(exc))
     except TRANSIENT as exc:

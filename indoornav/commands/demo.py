@@ -116,9 +116,18 @@ def _add_scene_pois(client, scene_dir: Path, map_id: str) -> list[str]:
 def _demo(args) -> int:
     import httpx
 
+    from contracts.settings import get_settings
     from indoornav.cli import UserError
-    from indoornav.commands.serve import Embedded, make_server, prepare
+    from indoornav.commands.serve import (
+        Embedded,
+        check_settings,
+        dashboard_link,
+        make_server,
+        prepare,
+    )
     from pipeline.scene.generate import generate
+
+    check_settings()
 
     home = Path(os.environ.get("INDOORNAV_HOME", "./data"))
     scene_dir = home / "scenes" / f"{args.size}-{args.seed}"
@@ -141,7 +150,10 @@ def _demo(args) -> int:
                 raise UserError(f"the services could not start on {args.host}:{args.port}")
             time.sleep(0.1)
 
-        with httpx.Client(base_url=base, timeout=300) as client:
+        # The demo uploads and adds POIs as the operator (who may do both).
+        token = get_settings().operator_token.get_secret_value()
+        auth = {"Authorization": f"Bearer {token}"}
+        with httpx.Client(base_url=base, timeout=300, headers=auth) as client:
             current = client.get(f"/v1/maps/{map_id}")
             version = current.json().get("current_version") if current.status_code == 200 else None
             job = None
@@ -166,7 +178,7 @@ def _demo(args) -> int:
             "stats": stats,
             "pois": pois,
             "mobile_url": f"{base}/app/?map={map_id}",
-            "dashboard_url": f"{base}/dashboard/maps/{map_id}",
+            "dashboard_url": dashboard_link(base, f"/dashboard/maps/{map_id}"),
             "api_docs_url": f"{base}/docs",
         }
         if args.json:

@@ -131,15 +131,39 @@ def make_server(host: str, port: int):
     return uvicorn.Server(config)
 
 
+def check_settings() -> None:
+    """Outside development, refuse default secrets before anything is started."""
+    from contracts.settings import InsecureSettings, get_settings, require_safe_settings
+    from indoornav.cli import UserError
+
+    try:
+        require_safe_settings(get_settings())
+    except InsecureSettings as exc:
+        raise UserError(str(exc)) from None
+
+
+def dashboard_link(base: str, path: str = "/dashboard/") -> str:
+    """The dashboard's address; in development with the (embedded, known) operator token
+    in its fragment, which the page keeps for the tab and no server ever receives."""
+    from contracts.settings import get_settings
+
+    s = get_settings()
+    if s.env == "development":
+        return f"{base}{path}#token={s.operator_token.get_secret_value()}"
+    return f"{base}{path} (sign in with INDOORNAV_OPERATOR_TOKEN)"
+
+
 def _serve(args) -> int:
+    check_settings()
     embedded = Embedded()
     try:
         settings = prepare(embedded, worker=not args.no_worker)
         server = make_server(args.host, args.port)
         base = f"http://{args.host}:{args.port}"
         print(
-            f"serve: store={settings.store} home={settings.home}\n"
-            f"serve: API {base}/docs · dashboard {base}/dashboard/ · mobile page {base}/app/",
+            f"serve: store={settings.store} home={settings.home} env={settings.env}\n"
+            f"serve: API {base}/docs · mobile page {base}/app/\n"
+            f"serve: dashboard {dashboard_link(base)}",
             file=sys.stderr,
         )
         server.run()

@@ -1,13 +1,20 @@
-"""Photo-set uploads, jobs, maps, POIs and exports (DESIGN.md HTTP API)."""
+"""Photo-set uploads, jobs, maps, POIs and exports (DESIGN.md HTTP API), plus what
+operators need beyond it: cancelling and retrying jobs, deleting a map.
+
+Who may call what is services/security.py's: uploads need the upload token, job control,
+POIs and deletion the operator token, the public reads are open or need the API key.
+"""
 
 from __future__ import annotations
 
 import csv
 import io
 import json
+import logging
+import math
 import time
+import unicodedata
 import uuid
-from pathlib import PurePosixPath
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, FastAPI, File, Form, HTTPException, UploadFile
@@ -22,44 +29,87 @@ from contracts.schemas import (
     MapPublic,
     MapVersionPublic,
     NavigationJobMessage,
+    PhotoRefused,
     PhotosetAccepted,
     PoiCreate,
     PoiList,
     PoiPublic,
 )
+from contracts.storage import ObjectStore, StorageError
+from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services import maps as mapdata
 from services.common import (
     LocStatsDep,
     MapIdDep,
     QueueDep,
     RecordsDep,
+    SettingsDep,
     StoreDep,
     VersionsDep,
     map_exists,
 )
+from services.security import Contributor, Operator, Public, checked_lifespan, install
+
+log = logging.getLogger("indoornav.api")
 
 router = APIRouter(prefix="/v1")
 
 _MAX_PHOTOS = 5000
-_PHOTO_SUFFIXES = {".jpg", ".jpeg", ".png"}
+_MAX_NAME = 200
+_PHOTO_SUFFIXES = {".jpg": "JPEG", ".jpeg": "JPEG", ".png": "PNG"}
+# Part types a phone or a browser may declare for a photo; anything else is refused.
+_PHOTO_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png",
+                "application/octet-stream"}  # fmt: skip
+# HTTP status of each reason pipeline.imagecheck gives for refusing a photo.
+_STATUS = {"empty": 400, "not_image": 415, "wrong_type": 415, "too_many_pixels": 413,
+           "too_small": 400, "corrupt": 400}  # fmt: skip
 
 
-def _photo_name(upload: UploadFile) -> str:
-    name = PurePosixPath((upload.filename or "").replace("\\", "/")).name
-    if not name or name.startswith("."):
-        raise HTTPException(status_code=400, detail=f"photo without a usable file name: {name!r}")
-    if PurePosixPath(name).suffix.lower() not in _PHOTO_SUFFIXES:
-        raise HTTPException(
-            status_code=415, detail=f"{name}: only JPEG and PNG photos are accepted"
-        )
-    return name
+class _Refused(Exception):
+    def __init__(self, status: int, reason: str):
+        self.status, self.reason = status, reason
+
+
+def _photo_name(raw: str) -> str:
+    """The photo's file name as uploaded, which must be a plain name: it becomes part of
+    an object key and is what a GCP file refers to."""
+    if not raw:
+        raise _Refused(400, "no file name")
+    if "/" in raw or "\\" in raw or raw in (".", "..") or raw.startswith("."):
+        raise _Refused(
+            400, "a plain file name is needed, without directories ('/', '\\', '..') "
+            "or a leading '.'"
+        )  # fmt: skip
+    if len(raw) > _MAX_NAME or any(unicodedata.category(c).startswith("C") for c in raw):
+        raise _Refused(400, f"a file name has at most {_MAX_NAME} printable characters")
+    suffix = "." + raw.rsplit(".", 1)[-1].lower() if "." in raw else ""
+    if suffix not in _PHOTO_SUFFIXES:
+        raise _Refused(415, "only JPEG and PNG photos are accepted (.jpg, .jpeg, .png)")
+    return raw
+
+
+def _check_photo(name: str, up: UploadFile, max_bytes: int, max_pixels: int) -> list[str]:
+    """The photo's warnings; raises _Refused with the reason it cannot be used."""
+    declared = (up.content_type or "").split(";")[0].strip().lower()
+    if declared not in _PHOTO_TYPES:
+        raise _Refused(415, f"sent as {declared!r}: photos go as image/jpeg or image/png")
+    up.file.seek(0)
+    data = up.file.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise _Refused(413, f"over the limit of {max_bytes} bytes per photo")
+    expect = _PHOTO_SUFFIXES["." + name.rsplit(".", 1)[-1].lower()]
+    try:
+        info = inspect_photo(data, max_pixels=max_pixels, expect=expect)  # type: ignore[arg-type]
+    except PhotoRejected as exc:
+        raise _Refused(_STATUS[exc.problem], exc.message) from None
+    return [f"{name}: {w}" for w in info.warnings]
 
 
 def _check_gcp(data: bytes) -> None:
     """Refuse a GCP file that does not follow DESIGN.md (`image,x,y,z`) before queueing."""
     try:
         rows = list(csv.reader(io.StringIO(data.decode("utf-8-sig"))))
-    except UnicodeDecodeError:
+    except (UnicodeDecodeError, csv.Error):
         raise HTTPException(status_code=400, detail="gcp: not a UTF-8 CSV file") from None
     if not rows or [c.strip() for c in rows[0]] != ["image", "x", "y", "z"]:
         raise HTTPException(status_code=400, detail="gcp: the header must be image,x,y,z")
@@ -67,36 +117,51 @@ def _check_gcp(data: bytes) -> None:
         if not row:
             continue
         try:
-            if len(row) != 4:
+            if len(row) != 4 or not all(math.isfinite(float(v)) for v in row[1:]):
                 raise ValueError
-            [float(v) for v in row[1:]]
         except ValueError:
             raise HTTPException(
                 status_code=400, detail=f"gcp line {i}: expected image,x,y,z with numbers"
             ) from None
 
 
+def _forget(store: ObjectStore, keys: list[str]) -> None:
+    """Best effort: remove what a refused upload had stored (the store may be down)."""
+    for key in reversed(keys):
+        try:
+            store.delete(key)
+        except StorageError:
+            return
+
+
 @router.post(
     "/maps/{map_id}/photosets",
     status_code=202,
     response_model=PhotosetAccepted,
-    responses={400: {}, 409: {}, 415: {}, 503: {}},
+    dependencies=[Contributor],
+    responses={400: {}, 401: {}, 403: {}, 409: {}, 413: {}, 415: {}, 503: {}},
 )
 def upload_photoset(
     map_id: MapIdDep,
     store: StoreDep,
     queue: QueueDep,
+    settings: SettingsDep,
     photos: Annotated[list[UploadFile], File(description="the photos, in capture order")],
     gcp: Annotated[UploadFile | None, File(description="CSV image,x,y,z")] = None,
     mode: Annotated[Literal["build", "grow"], Form()] = "build",
 ) -> JSONResponse:
-    """Store a photo set durably, then queue a build or grow job for it."""
+    """Store a photo set durably, then queue a build or grow job for it.
+
+    Each photo is checked first (a plain file name, JPEG or PNG by its content, within
+    the size and pixel limits, decodable to the end). A photo that fails is refused,
+    with its reason and status in `refused`, and the rest of the set is taken; when no
+    photo is left the answer is that 4xx, and nothing is stored."""
     if not photos:
         raise HTTPException(status_code=400, detail="no photos in the upload")
     if len(photos) > _MAX_PHOTOS:
         raise HTTPException(status_code=400, detail=f"at most {_MAX_PHOTOS} photos per set")
-    names = [_photo_name(p) for p in photos]
-    dupes = sorted({n for n in names if names.count(n) > 1})
+    raw_names = [p.filename or "" for p in photos]
+    dupes = sorted({n for n in raw_names if n and raw_names.count(n) > 1})
     if dupes:
         raise HTTPException(status_code=400, detail=f"duplicate photo names: {dupes[:5]}")
     if mode == "grow" and not store.exists(f"maps/{map_id}/CURRENT"):
@@ -104,39 +169,79 @@ def upload_photoset(
             status_code=409,
             detail=f"map {map_id!r} has no published version to grow: upload with mode=build",
         )
-    gcp_bytes = gcp.file.read() if gcp is not None else None
+    gcp_bytes = gcp.file.read(settings.max_body_bytes + 1) if gcp is not None else None
     if gcp_bytes is not None:
+        if len(gcp_bytes) > settings.max_body_bytes:
+            raise HTTPException(
+                status_code=413, detail=f"gcp: over the limit of {settings.max_body_bytes} bytes"
+            )
         _check_gcp(gcp_bytes)
+
+    good: list[tuple[str, UploadFile]] = []
+    refused: list[PhotoRefused] = []
+    notes: list[str] = []
+    for raw, up in zip(raw_names, photos, strict=True):
+        try:
+            name = _photo_name(raw)
+            notes += _check_photo(name, up, settings.max_photo_bytes, settings.max_image_pixels)
+            good.append((name, up))
+        except _Refused as r:
+            # The name as sent, cut and printable: it is shown, never used as a path.
+            shown = raw[:_MAX_NAME].encode("unicode_escape").decode("ascii")
+            refused.append(PhotoRefused(name=shown, status=r.status, reason=r.reason))
+    if not good:
+        shown = "; ".join(f"{r.name}: {r.reason}" for r in refused[:10])
+        more = f"; and {len(refused) - 10} more" if len(refused) > 10 else ""
+        raise HTTPException(
+            status_code=refused[0].status,
+            detail=f"no usable photo in the upload, nothing was stored: {shown}{more}",
+        )
 
     photoset_id = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
     job_id = uuid.uuid4().hex
-    keys = []
+    keys: list[str] = []
+    stored: list[str] = []
     # Every photo is in the store before the 202: a worker that starts later, or again
-    # after a crash, finds the whole set.
-    for name, up in zip(names, photos, strict=True):
-        key = f"maps/{map_id}/photos/{photoset_id}/{name}"
-        store.put_bytes(key, up.file.read())
-        keys.append(key)
-    gcp_key = None
-    if gcp_bytes is not None:
-        gcp_key = f"maps/{map_id}/photosets/{photoset_id}/gcp.csv"
-        store.put_bytes(gcp_key, gcp_bytes)
-    msg = BuildJobMessage(
-        job_id=job_id,
-        map_id=map_id,
-        mode=mode,
-        photoset_id=photoset_id,
-        photo_keys=keys,
-        gcp_key=gcp_key,
-    )
-    store.put_bytes(
-        f"maps/{map_id}/photosets/{photoset_id}/manifest.json",
-        json.dumps({**msg.model_dump(mode="json"), "uploaded_at": time.time()}).encode(),
-    )
+    # after a crash, finds the whole set. If the store or the queue fails part-way, the
+    # answer is a 503 and no job id: nothing is acknowledged that is not stored.
     try:
+        for name, up in good:
+            key = f"maps/{map_id}/photos/{photoset_id}/{name}"
+            keys.append(key)
+            up.file.seek(0)
+            store.put_bytes(key, up.file.read())
+            stored.append(key)
+        gcp_key = None
+        if gcp_bytes is not None:
+            gcp_key = f"maps/{map_id}/photosets/{photoset_id}/gcp.csv"
+            store.put_bytes(gcp_key, gcp_bytes)
+            stored.append(gcp_key)
+        msg = BuildJobMessage(
+            job_id=job_id,
+            map_id=map_id,
+            mode=mode,
+            photoset_id=photoset_id,
+            photo_keys=keys,
+            gcp_key=gcp_key,
+            refused=[r.model_dump() for r in refused],
+        )
+        manifest = f"maps/{map_id}/photosets/{photoset_id}/manifest.json"
+        store.put_bytes(
+            manifest,
+            json.dumps({**msg.model_dump(mode="json"), "uploaded_at": time.time()}).encode(),
+        )
+        stored.append(manifest)
         queue.submit(mode, map_id, msg, job_id=job_id)
-    except QueueUnavailable as exc:
-        raise HTTPException(status_code=503, detail=str(exc)) from None
+    except (StorageError, QueueUnavailable) as exc:
+        what = "object store" if isinstance(exc, StorageError) else "job queue"
+        log.warning("upload to map %s refused: %s unavailable: %s", map_id, what, exc)
+        _forget(store, stored)
+        raise HTTPException(
+            status_code=503,
+            detail=f"the {what} is unavailable, the photo set was not accepted "
+            f"(send it again later): {exc}",
+            headers={"Retry-After": "10"},
+        ) from None
     body = PhotosetAccepted(
         job_id=job_id,
         map_id=map_id,
@@ -144,11 +249,18 @@ def upload_photoset(
         mode=mode,
         photos=len(keys),
         job_url=f"/v1/jobs/{job_id}",
+        refused=refused,
+        warnings=notes,
     )
     return JSONResponse(status_code=202, content=body.model_dump(mode="json"))
 
 
-@router.post("/maps/{map_id}/navigation", status_code=202, responses={404: {}, 503: {}})
+@router.post(
+    "/maps/{map_id}/navigation",
+    status_code=202,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 503: {}},
+)
 def rebuild_navigation(map_id: MapIdDep, store: StoreDep, queue: QueueDep) -> JSONResponse:
     """Rebuild the navigation artefacts of the current version as a new map version."""
     if not store.exists(f"maps/{map_id}/CURRENT"):
@@ -164,13 +276,18 @@ def rebuild_navigation(map_id: MapIdDep, store: StoreDep, queue: QueueDep) -> JS
     )
 
 
-@router.get("/jobs", response_model=JobList)
+@router.get("/jobs", response_model=JobList, dependencies=[Operator])
 def list_jobs(records: RecordsDep, map: str | None = None, limit: int = 50) -> JobList:
     """The most recent jobs first (optionally of one map)."""
     return JobList(jobs=records.list(limit=min(max(limit, 1), 500), map_id=map))
 
 
-@router.get("/jobs/{job_id}", response_model=JobPublic, responses={404: {}})
+@router.get(
+    "/jobs/{job_id}",
+    response_model=JobPublic,
+    dependencies=[Contributor],
+    responses={401: {}, 403: {}, 404: {}},
+)
 def get_job(job_id: str, records: RecordsDep) -> JobPublic:
     """State, stage, progress (0..1), log lines and the result or the reason of a failure."""
     job = records.get(job_id)
@@ -179,13 +296,18 @@ def get_job(job_id: str, records: RecordsDep) -> JobPublic:
     return job
 
 
-@router.get("/maps", response_model=MapList)
+@router.get("/maps", response_model=MapList, dependencies=[Public])
 def list_maps(store: StoreDep) -> MapList:
     """Every map that has photos or versions."""
     return MapList(maps=mapdata.map_ids(store))
 
 
-@router.get("/maps/{map_id}", response_model=MapPublic, responses={404: {}})
+@router.get(
+    "/maps/{map_id}",
+    response_model=MapPublic,
+    dependencies=[Contributor],
+    responses={401: {}, 403: {}, 404: {}},
+)
 def get_map(
     map_id: MapIdDep, store: StoreDep, versions: VersionsDep, loc: LocStatsDep
 ) -> MapPublic:
@@ -213,18 +335,99 @@ def get_map(
     )
 
 
-@router.get("/maps/{map_id}/pois", response_model=PoiList)
+@router.get("/maps/{map_id}/pois", response_model=PoiList, dependencies=[Public])
 def get_pois(map_id: MapIdDep, store: StoreDep, versions: VersionsDep) -> PoiList:
     """Named destinations: those the map derives and those operators added."""
     return PoiList(pois=mapdata.pois(store, versions, map_id))
 
 
-@router.post("/maps/{map_id}/pois", status_code=201, response_model=PoiPublic)
+@router.post(
+    "/maps/{map_id}/pois",
+    status_code=201,
+    response_model=PoiPublic,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}},
+)
 def add_poi(map_id: MapIdDep, poi: PoiCreate, store: StoreDep) -> PoiPublic:
     """Add or replace an operator's named destination."""
     if not map_exists(store, map_id):
         raise HTTPException(status_code=404, detail=f"no map {map_id!r}")
     return mapdata.put_operator_poi(store, map_id, poi)
+
+
+# --- operators: job control and deleting maps ------------------------------------------
+
+
+def _job_or_404(records, job_id: str) -> JobPublic:
+    job = records.get(job_id)
+    if job is None:
+        raise HTTPException(status_code=404, detail=f"no job {job_id!r}")
+    return job
+
+
+@router.post(
+    "/jobs/{job_id}/cancel",
+    response_model=JobPublic,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 409: {}},
+)
+def cancel_job(job_id: str, records: RecordsDep) -> JobPublic:
+    """Cancel a queued or running job: it is dropped, or stops at its next step, and
+    publishes nothing."""
+    job = _job_or_404(records, job_id)
+    if job.state in ("succeeded", "failed"):
+        raise HTTPException(status_code=409, detail=f"job {job_id} already {job.state}")
+    records.cancel(job_id)
+    return _job_or_404(records, job_id)
+
+
+@router.post(
+    "/jobs/{job_id}/retry",
+    status_code=202,
+    response_model=JobPublic,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 409: {}, 503: {}},
+)
+def retry_job(job_id: str, records: RecordsDep, queue: QueueDep) -> JobPublic:
+    """Queue a failed (or cancelled) job again; steps it had finished are not redone."""
+    job = _job_or_404(records, job_id)
+    if job.state != "failed":
+        raise HTTPException(
+            status_code=409, detail=f"job {job_id} is {job.state}: only a failed job is retried"
+        )
+    try:
+        queue.retry(job)
+    except ValueError as exc:
+        raise HTTPException(status_code=409, detail=str(exc)) from None
+    return _job_or_404(records, job_id)
+
+
+@router.delete(
+    "/maps/{map_id}",
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 409: {}, 503: {}},
+)
+def delete_map(map_id: MapIdDep, store: StoreDep, records: RecordsDep) -> dict:
+    """Delete a map: its versions, photos, photo sets and POIs. Refused while one of its
+    jobs is queued or running (cancel it first)."""
+    if not map_exists(store, map_id):
+        raise HTTPException(status_code=404, detail=f"no map {map_id!r}")
+    busy = [j.job_id for j in records.list(limit=500, map_id=map_id)
+            if j.state in ("queued", "running")]  # fmt: skip
+    if busy:
+        raise HTTPException(
+            status_code=409,
+            detail=f"map {map_id!r} has {len(busy)} job(s) queued or running "
+            f"({', '.join(busy[:3])}): cancel them first",
+        )
+    prefix = f"maps/{map_id}/"
+    # CURRENT first: from then on no service serves the map, whatever else remains.
+    store.delete(prefix + "CURRENT")
+    keys = list(store.list(prefix))
+    for key in keys:
+        store.delete(key)
+    log.info("map %s deleted (%d objects)", map_id, len(keys) + 1)
+    return {"map_id": map_id, "deleted_objects": len(keys) + 1}
 
 
 _EXPORTS = {
@@ -251,6 +454,7 @@ def _export_route(export_name: str, media_type: str):
         get_export,
         methods=["GET"],
         response_class=FileResponse,
+        dependencies=[Public],
         responses={404: {}, 503: {}},
     )
 
@@ -260,9 +464,9 @@ for _name, _media in _EXPORTS.items():
 
 
 def create_app() -> FastAPI:
-    app = FastAPI(title="indoornav api", version="1")
+    app = FastAPI(title="indoornav api", version="1", lifespan=checked_lifespan())
     app.include_router(router)
-    return app
+    return install(app)
 
 
 app = create_app()

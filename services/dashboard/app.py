@@ -15,13 +15,16 @@ from fastapi.responses import FileResponse, RedirectResponse
 
 from services import maps as mapdata
 from services.common import MapIdDep, VersionsDep
+from services.security import Operator, checked_lifespan, install
 
 STATIC = Path(__file__).parent / "static"
 
 router = APIRouter()
 
 
-@router.get("/v1/maps/{map_id}/qa/topview", responses={404: {}})
+@router.get(
+    "/v1/maps/{map_id}/qa/topview", dependencies=[Operator], responses={401: {}, 403: {}, 404: {}}
+)
 def topview(map_id: MapIdDep, versions: VersionsDep) -> dict[str, Any]:
     """Top view of the current version: points, cameras and headings, obstacles, and the
     coverage heat map of viewing angles, in plan coordinates (x, z)."""
@@ -51,10 +54,10 @@ def create_app() -> FastAPI:
     """The dashboard alone still needs the API it reads: mount it next to services.api."""
     from services.api.app import router as api_router
 
-    app = FastAPI(title="indoornav dashboard", version="1")
+    app = FastAPI(title="indoornav dashboard", version="1", lifespan=checked_lifespan())
     app.include_router(router)
     app.include_router(api_router)
-    return app
+    return install(app)
 
 
 app = create_app()

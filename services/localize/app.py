@@ -3,27 +3,83 @@
 One `pipeline.localization.Localizer` per map, loaded once; when a new version is
 published the next query swaps it in (`Localizer.swap`), queries in flight finish on the
 old one. Only counters and latencies are recorded (services.common.LocStatsDep), never
-the photo.
+the photo: it is parsed in memory (never spooled to a temporary file), checked from its
+header (format, pixel limit) before the localiser decodes it, and dropped with the
+answer. Its file name is not passed on either.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from contextlib import aclosing
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, File, HTTPException, UploadFile
+import redis
+from fastapi import APIRouter, Depends, FastAPI, File, HTTPException, Request, UploadFile
+from fastapi.routing import APIRoute
+from python_multipart.multipart import parse_options_header
+from starlette.formparsers import MultiPartException, MultiPartParser
 
 from contracts.schemas import LocalizePublic
-from services.common import LocStatsDep, MapIdDep, MapVersions, NotAvailable, VersionsDep
+from pipeline.imagecheck import PhotoRejected, inspect_photo
+from services.common import (
+    LocStatsDep,
+    MapIdDep,
+    MapVersions,
+    NotAvailable,
+    SettingsDep,
+    VersionsDep,
+)
+from services.security import Public, checked_lifespan, install, localize_rate_limit
 
-router = APIRouter(prefix="/v1")
+log = logging.getLogger("indoornav.localize")
 
-_MAX_BYTES = 25 * 1024 * 1024
-_MAGIC = (b"\xff\xd8\xff", b"\x89PNG\r\n\x1a\n")
+
+class _InMemoryParser(MultiPartParser):
+    # Starlette spools a file part over 1 MB to a temporary file; a query photo must
+    # never touch the disk, and the request is bounded by INDOORNAV_MAX_QUERY_BYTES.
+    spool_max_size = 1 << 62
+
+
+class _QueryRequest(Request):
+    async def _get_form(self, *, max_files=1000, max_fields=1000, max_part_size=1024 * 1024):
+        if self._form is None:
+            ctype, _ = parse_options_header(self.headers.get("Content-Type"))
+            if ctype != b"multipart/form-data":
+                return await super()._get_form(
+                    max_files=max_files, max_fields=max_fields, max_part_size=max_part_size
+                )
+            try:
+                async with aclosing(self.stream()) as stream:
+                    parser = _InMemoryParser(
+                        self.headers, stream, max_files=2, max_fields=8, max_part_size=4096
+                    )
+                    self._form = await parser.parse()
+            except MultiPartException as exc:
+                raise HTTPException(status_code=400, detail=exc.message) from None
+        return self._form
+
+
+class _InMemoryRoute(APIRoute):
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def in_memory(request: Request):
+            return await handler(_QueryRequest(request.scope, request.receive))
+
+        return in_memory
+
+
+router = APIRouter(prefix="/v1", route_class=_InMemoryRoute)
+
+# Part types a phone or a browser may declare for a photo.
+_IMAGE_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png",
+                "application/octet-stream"}  # fmt: skip
+_STATUS = {"empty": 400, "not_image": 415, "wrong_type": 415, "too_many_pixels": 413,
+           "too_small": 400, "corrupt": 400}  # fmt: skip
 
 
 class Localizers:
@@ -71,38 +127,61 @@ class Localizers:
 LOCALIZERS = Localizers()
 
 
+def _record(stats, map_id: str, **kw) -> None:
+    """Statistics are best effort: a query is answered even while Redis is away."""
+    try:
+        stats.record(map_id, **kw)
+    except redis.RedisError as exc:
+        log.warning("localisation statistics of map %s not recorded: %s", map_id, exc)
+
+
+def _check_query(image: UploadFile, max_bytes: int, max_pixels: int) -> bytes:
+    declared = (image.content_type or "").split(";")[0].strip().lower()
+    if declared not in _IMAGE_TYPES:
+        raise HTTPException(
+            status_code=415,
+            detail=f"sent as {declared!r}: the image goes as image/jpeg or image/png",
+        )
+    data = image.file.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise HTTPException(status_code=413, detail=f"image over the limit of {max_bytes} bytes")
+    try:
+        # The header only: the localiser decodes the photo once, in its worker.
+        inspect_photo(data, max_pixels=max_pixels, decode=False)
+    except PhotoRejected as exc:
+        raise HTTPException(status_code=_STATUS[exc.problem], detail=exc.message) from None
+    return data
+
+
 @router.post(
     "/maps/{map_id}/localize",
     response_model=LocalizePublic,
     response_model_exclude_none=True,
-    responses={400: {}, 404: {}, 413: {}, 415: {}, 503: {}},
+    dependencies=[Public, Depends(localize_rate_limit)],
+    responses={400: {}, 401: {}, 404: {}, 413: {}, 415: {}, 429: {}, 503: {}},
 )
 def localize(
     map_id: MapIdDep,
     versions: VersionsDep,
     stats: LocStatsDep,
+    settings: SettingsDep,
     image: Annotated[UploadFile, File(description="a JPEG or PNG photo")],
 ) -> dict[str, Any]:
     """Position and heading of the camera that took the photo, or found=false and why."""
     t0 = time.perf_counter()
-    data = image.file.read(_MAX_BYTES + 1)
     try:
-        if not data:
-            raise HTTPException(status_code=400, detail="empty image")
-        if len(data) > _MAX_BYTES:
-            raise HTTPException(status_code=413, detail=f"image larger than {_MAX_BYTES} bytes")
-        if not data.startswith(_MAGIC):
-            raise HTTPException(status_code=415, detail="the image must be a JPEG or PNG")
+        data = _check_query(image, settings.max_query_bytes, settings.max_image_pixels)
         loc = LOCALIZERS.get(versions, map_id)
         try:
-            answer = loc.localize(data, name=image.filename)
+            answer = loc.localize(data)
         except ValueError as exc:  # BadImage: bytes with a photo's header but no photo
             raise HTTPException(status_code=400, detail=f"unreadable image: {exc}") from None
     except HTTPException as exc:
         if exc.status_code < 500 and exc.status_code != 404:
-            stats.record(map_id, found=None, latency_ms=(time.perf_counter() - t0) * 1e3)
+            _record(stats, map_id, found=None, latency_ms=(time.perf_counter() - t0) * 1e3)
         raise
-    stats.record(
+    _record(
+        stats,
         map_id,
         found=bool(answer.get("found")),
         latency_ms=(time.perf_counter() - t0) * 1e3,
@@ -113,16 +192,14 @@ def localize(
     return answer
 
 
-@asynccontextmanager
-async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    yield
-    LOCALIZERS.close()  # stops the matcher processes
-
-
 def create_app() -> FastAPI:
-    app = FastAPI(title="indoornav localize", version="1", lifespan=lifespan)
+    app = FastAPI(
+        title="indoornav localize",
+        version="1",
+        lifespan=checked_lifespan(on_shutdown=LOCALIZERS.close),  # stops the matchers
+    )
     app.include_router(router)
-    return app
+    return install(app)
 
 
 app = create_app()

@@ -21,6 +21,7 @@ from contracts.schemas import RouteCreate, RouteEndpoint, RoutePublic
 from contracts.storage import ObjectStore
 from services import maps as mapdata
 from services.common import MapIdDep, MapVersions, StoreDep, VersionsDep
+from services.security import Public, checked_lifespan, install
 
 router = APIRouter(prefix="/v1")
 
@@ -99,7 +100,8 @@ def _position(
 @router.post(
     "/maps/{map_id}/route",
     response_model=RoutePublic,
-    responses={400: {}, 404: {}, 422: {}, 503: {}},
+    dependencies=[Public],
+    responses={400: {}, 401: {}, 404: {}, 415: {}, 422: {}, 503: {}},
 )
 def route(
     map_id: MapIdDep, body: RouteCreate, store: StoreDep, versions: VersionsDep
@@ -160,9 +162,9 @@ def minimap(map_id: MapIdDep, minimap_id: str) -> Response:
 
 
 def create_app() -> FastAPI:
-    app = FastAPI(title="indoornav route", version="1")
+    app = FastAPI(title="indoornav route", version="1", lifespan=checked_lifespan())
     app.include_router(router)
-    return app
+    return install(app)
 
 
 app = create_app()

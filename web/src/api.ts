@@ -70,6 +70,11 @@ function detail(body: unknown): string | null {
   return null;
 }
 
+// The API key, when the services want one (INDOORNAV_API_KEY): it comes in the link's
+// fragment (/app/?map=lib#key=...), which a browser never sends to a server, and is held
+// in memory only, like everything else this page knows.
+const apiKey = new URLSearchParams(location.hash.slice(1)).get("key");
+
 /** fetch + JSON with a deadline. `onSlow` fires once when the answer takes longer than usual. */
 export async function request<T>(
   url: string,
@@ -82,7 +87,9 @@ export async function request<T>(
   let r: Response;
   try {
     // no-store: nothing about the user (photos, positions) stays in the browser's cache.
-    r = await fetch(url, { ...rest, signal: ctl.signal, cache: "no-store", credentials: "omit" });
+    const headers = new Headers(rest.headers);
+    if (apiKey) headers.set("X-API-Key", apiKey);
+    r = await fetch(url, { ...rest, headers, signal: ctl.signal, cache: "no-store", credentials: "omit" });
   } catch (e) {
     if (ctl.signal.aborted) {
       throw new ApiError(`The server did not answer within ${Math.round(timeoutMs / 1000)} s. Try again.`, null, true);
@@ -102,6 +109,18 @@ export async function request<T>(
     const d = detail(body);
     if (r.status === 503) {
       throw new ApiError(`The service is busy or not ready${d ? `: ${d}` : ""}. Try again in a moment.`, 503, true);
+    }
+    if (r.status === 401 || r.status === 403) {
+      throw new ApiError(
+        apiKey
+          ? "This link's key is not accepted here. Ask the building's operator for a new link."
+          : "This service needs a key: open the link the building's operator gave you (it carries the key).",
+        r.status,
+        false,
+      );
+    }
+    if (r.status === 429) {
+      throw new ApiError("Too many photos in a short time. Wait a moment and try again.", 429, true);
     }
     if (r.status >= 500) {
       throw new ApiError(`The server failed (${r.status}). Try again.`, r.status, true);
