@@ -64,9 +64,13 @@ def test_photographer_protocol(small_scene):
     for a, b in zip(poses[:-1], poses[1:], strict=True):
         step = np.linalg.norm((b.center - a.center)[[0, 2]])
         turn = abs(lay.angle_wrap(b.heading_deg - a.heading_deg))
-        # Steps of about 0.6-1.0 m, a photo every 15 degrees of turn.
+        # Steps of about 0.6-1.0 m, a photo every 15 degrees of turn; a turn is walked
+        # (0.2 m between its photos), never made on the spot, so every pair has a baseline.
         assert step <= 1.1 and turn <= 15.5, (step, turn)
-        assert step > 0.5 or step < 1e-6, step
+        if turn > 1e-3:
+            assert step >= 0.2 - 1e-6, (step, turn)
+        else:
+            assert step > 0.5, step
     # A closed loop: the walk ends a step before where it started.
     assert np.linalg.norm(centres[0, [0, 2]] - centres[-1, [0, 2]]) < 1.1
 

@@ -25,6 +25,10 @@ from pipeline.scene.trajectory import CLEARANCE, mapping_walk, perturbed
 from pipeline.shortest_path import VisibilityGraph, free_space
 
 SCHEMA = "indoornav-scene/1"
+# Bumped when the same seed renders other photos (2: turns while walking on; 3: notices
+# between the posters on the walls), so that an
+# older render is not reused.
+GENERATOR = 3
 AGENT_RADIUS = 0.25
 MAKE, MODEL = "IndoorNav", "RenderCam 4:3"
 SENSOR_WIDTH_MM = 6.4  # a typical phone main sensor
@@ -291,7 +295,9 @@ def generate(
     meta_path = out / "ground_truth" / "scene.json"
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
-        if meta.get("schema") == SCHEMA and meta.get("seed") == seed and meta.get("size") == size:
+        if (meta.get("schema"), meta.get("generator"), meta.get("seed"), meta.get("size")) == (
+            SCHEMA, GENERATOR, seed, size
+        ):
             _log(f"scene: reusing the render in {out}")
             return meta
     if size not in QUERY_COUNTS:
@@ -366,6 +372,7 @@ def generate(
     timings["total"] = time.perf_counter() - t0
     meta = {
         "schema": SCHEMA,
+        "generator": GENERATOR,
         "seed": seed,
         "size": size,
         "scene": scene.name,

@@ -187,7 +187,20 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
         art = poster(rng, pw, ph, ppm) if rng.random() < 0.75 else sign(rng, pw, 0.25, ppm)
         top = rng.uniform(0.6, 1.4) if art.shape[0] > 0.3 * ppm else rng.uniform(0.5, 1.0)
         paste(img, art, int(x * ppm), int(top * ppm))
-        x += pw + rng.uniform(0.15, 0.7)
+        x += pw
+        gap = rng.uniform(0.15, 0.7)
+        # Between the posters: notices, room signs and switches, as on a real wall. Without
+        # them three photos taken 15 degrees apart near a wall shared only bare paint, and an
+        # incremental mapper could not carry the model round a corner (full-1, generator 1).
+        k = x + 0.05
+        while k < x + gap - 0.2 and not any(a - 0.1 < k + 0.2 and k < b + 0.1 for a, b in blank_spans):
+            nw = rng.uniform(0.1, min(0.3, x + gap - k - 0.05))
+            item = sign(rng, nw, rng.uniform(0.08, 0.15), ppm) if rng.random() < 0.5 else poster(
+                rng, nw, rng.uniform(0.12, 0.3), ppm
+            )
+            paste(img, item, int(k * ppm), int(rng.uniform(0.8, 1.9) * ppm))
+            k += nw + rng.uniform(0.05, 0.2)
+        x += gap
     img[h - rail : h - rail + max(2, int(0.03 * ppm))] = (np.array(color) * 0.75).astype(np.uint8)
     return img
 

@@ -1,8 +1,14 @@
 """The photographer's walk (the study's protocol) and the query views.
 
 Mapping: a loop one way, the same loop the other way, then up and down the aisles; steps of
-0.6-1.0 m, a photo every 15 degrees while turning on the spot, the camera at 1.4-1.7 m and
-turned 45 degrees off the walking direction towards what is being mapped.
+0.6-1.0 m, a photo every 15 degrees of turn, the camera at 1.4-1.7 m and turned 45 degrees
+off the walking direction towards what is being mapped.
+
+At a corner the photographer turns while walking on, as a capture guide asks: each photo of
+the turn is taken TURN_WALK metres further along the next leg. A turn on the spot gives
+photos with no baseline between them; what they see first (the next wall) cannot be
+triangulated, and an incremental mapper loses the thread there (measured on the full scene:
+the corner turns split the first 75 photos into 4 models once wrong pairs were refused).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ from pipeline.geometry import Pose, look_pose
 from pipeline.scene.layout import Scene, angle_wrap, free_of_obstacles
 
 TURN_STEP = 15.0
+TURN_WALK = 0.2  # metres walked between two photos of a turn
 CLEARANCE = 0.3
 
 
@@ -45,24 +52,37 @@ class Walker:
         self.shots.append(Shot(pose, segment))
         self.heading = heading
 
-    def turn_to(self, x: float, z: float, heading: float, segment: str, direction: int = 0) -> None:
-        """Turn on the spot to `heading`, a photo every ~15 degrees of turn."""
+    def turn_to(
+        self,
+        x: float,
+        z: float,
+        heading: float,
+        segment: str,
+        direction: int = 0,
+        along: tuple[float, float] | None = None,
+    ) -> float:
+        """Turn to `heading`, a photo every ~15 degrees of turn. With `along` (a unit vector
+        in plan) each photo of the turn is taken TURN_WALK further that way; returns the
+        distance walked."""
         if self.heading is None:
             self.shoot(x, z, heading, segment)
-            return
+            return 0.0
         delta = angle_wrap(heading - self.heading)
         if direction and np.sign(delta) != direction and abs(delta) > 1e-6:
             delta += 360.0 * direction
         n = int(math.ceil(abs(delta) / TURN_STEP - 1e-9))
         start = self.heading
+        step = TURN_WALK if along is not None else 0.0
+        ux, uz = along if along is not None else (0.0, 0.0)
         for k in range(1, n + 1):
-            self.shoot(x, z, angle_wrap(start + delta * k / n), segment)
+            self.shoot(x + ux * step * k, z + uz * step * k, angle_wrap(start + delta * k / n), segment)
+        return step * n
 
     def walk(
         self, path: list[tuple[float, float]], offset: float, segment: str, closed=False
     ) -> None:
         """Walk a polyline, camera turned `offset` degrees off the walking direction (positive
-        turns towards +heading), turning on the spot at each corner."""
+        turns towards +heading), turning while walking on at each corner."""
         pts = [np.array(p, float) for p in path]
         if closed:
             pts.append(pts[0])
@@ -70,12 +90,17 @@ class Walker:
             d = b - a
             length = float(np.linalg.norm(d))
             walk_heading = math.degrees(math.atan2(d[1], d[0]))
-            self.turn_to(a[0], a[1], angle_wrap(walk_heading + offset), segment)
-            # Steps of 0.6-1.0 m: split the leg evenly, jitter each stop a little.
-            n = max(1, round(length / 0.8))
+            u = (float(d[0] / length), float(d[1] / length))
+            walked = self.turn_to(a[0], a[1], angle_wrap(walk_heading + offset), segment, along=u)
+            if walked >= length - 0.3:
+                raise ValueError(f"leg of {length:.2f} m too short for its turn ({walked:.2f} m)")
+            # Steps of 0.6-1.0 m over the rest of the leg: split it evenly, jitter each stop.
+            start = a + d * (walked / length)
+            rest = length - walked
+            n = max(1, round(rest / 0.8))
             for k in range(1, n):
-                s = (k + self.rng.uniform(-0.12, 0.12)) * length / n
-                p = a + d * (s / length)
+                s = (k + self.rng.uniform(-0.12, 0.12)) * rest / n
+                p = start + d * (s / length)
                 self.shoot(p[0], p[1], angle_wrap(walk_heading + offset), segment)
         self.turn_to(pts[-1][0], pts[-1][1], self.heading, segment)
 
