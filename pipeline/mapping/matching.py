@@ -34,6 +34,10 @@ class MatchOptions:
     min_num_inliers_far: int = 50
     near_gap: int = 3
     ransac_max_error: float = 4.0  # px
+    # COLMAP's 10000 trials are spent on pairs that do not overlap (their RANSAC never
+    # reaches its confidence). 2000 changed no pair's verdict on 150 pairs of full-1 and
+    # cut verification from 27.5 to 16.5 ms a pair (one core); 1000 lost inliers on 2.
+    ransac_max_trials: int = 2000
     seed: int = 0
 
 
@@ -91,6 +95,7 @@ def match_chunk(
     tvg_opts = pycolmap.TwoViewGeometryOptions()
     tvg_opts.min_num_inliers = options.min_num_inliers
     tvg_opts.ransac.max_error = options.ransac_max_error
+    tvg_opts.ransac.max_num_trials = options.ransac_max_trials
     tvg_opts.ransac.random_seed = options.seed  # same input, same database
     unit: dict[int, np.ndarray] = {}
 
