@@ -105,6 +105,28 @@ def find_poi(store: ObjectStore, versions: MapVersions, map_id: str, poi_id: str
 # --- navigation and exports ------------------------------------------------------------
 
 
+class _OneAtATime:
+    """A loaded Navigation used by one request thread at a time. Its geometry tests run
+    on shapely's prepared geometries, whose GEOS indices are not safe to query from two
+    threads at once: concurrent routes crashed the process (SIGSEGV in
+    PreparedPolygon::covers) under the reliability benchmark's load."""
+
+    def __init__(self, nav: Any):
+        self._nav = nav
+        self._lock = threading.RLock()
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._nav, name)
+        if not callable(attr):
+            return attr
+
+        def locked(*args: Any, **kwargs: Any) -> Any:
+            with self._lock:
+                return attr(*args, **kwargs)
+
+        return locked
+
+
 def navigation_of(versions: MapVersions, map_id: str):
     """The current version's navigation (query side), loaded once per version."""
     try:
@@ -114,7 +136,7 @@ def navigation_of(versions: MapVersions, map_id: str):
 
     def load(bundle: Path, version: str):
         try:
-            return Navigation.load(bundle, version=version)
+            return _OneAtATime(Navigation.load(bundle, version=version))
         except NavigationMissing as exc:
             raise NotAvailable(
                 f"navigation of map {map_id!r} version {version}", str(exc)
