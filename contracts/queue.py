@@ -68,7 +68,13 @@ def make_celery(settings: Settings, main: str = "indoornav") -> Celery:
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
         task_default_queue=settings.queue_name,
-        broker_transport_options={"visibility_timeout": settings.job_visibility_timeout_s},
+        broker_transport_options={
+            "visibility_timeout": settings.job_visibility_timeout_s,
+            # Look for messages of lost workers every 10 s (kombu's default scans every
+            # 10th look, ~100 s): a dead worker's job is back within the timeout + 10 s.
+            "unacked_restore_interval": 10,
+            "unacked_restore_throttle": 1,
+        },
         broker_connection_retry_on_startup=True,
         # Sending a job rides out a Redis restart (about 10 s) before the upload says 503.
         task_publish_retry_policy={

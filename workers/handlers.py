@@ -204,6 +204,12 @@ def _publish(
 ) -> dict[str, Any]:
     mapbundle = _mapbundle()
     ctx.check_cancelled("publishing")
+    # A redelivered copy of this job (its first worker outlived the visibility timeout)
+    # may have published meanwhile: then this one only repeats its answer.
+    done = _already_published(store, map_id, ctx.job_id)
+    if done is not None:
+        ctx.log(f"version {done.get('version')} already published by another attempt")
+        return done
     ctx.stage("publish", 0.96, "publishing the map version")
     version = mapbundle.publish(store, map_id, bundle)
     result = {**result, "map_id": map_id, "version": version}
