@@ -111,21 +111,59 @@ DATASETS = ROOT.parent / "shared" / "datasets"
 # --- services stack (tests/test_services*.py, tests/test_dashboard*.py) ----------------
 
 
+# The shared stack's secrets come from its environment, as in production (not the
+# embedded development defaults).
+SVC_UPLOAD_TOKEN = "test-upload-token-4f9a2c7e"
+SVC_OPERATOR_TOKEN = "test-operator-token-8b1d6e3f"
+
+
 class SvcStack:
     """Redis, the S3 server, a Celery worker and the gateway, as `indoornav serve` runs
     them, with the store on S3."""
+
+    upload_headers = {"Authorization": f"Bearer {SVC_UPLOAD_TOKEN}"}
+    operator_headers = {"Authorization": f"Bearer {SVC_OPERATOR_TOKEN}"}
 
     def __init__(self, base_url: str, env: dict[str, str], logs: dict[str, Path]):
         self.base_url = base_url
         self.env = env
         self.logs = logs
 
+    def store(self):
+        from contracts.storage import S3Store
+
+        e = self.env
+        return S3Store(e["INDOORNAV_S3_ENDPOINT"], "test", "test", e["INDOORNAV_S3_BUCKET"])
+
+    def submit_stored(self, map_id: str, photos: dict[str, bytes]) -> str:
+        """A build job of photos written straight into the store, bypassing the upload's
+        checks (photos damaged in storage): what the worker does with them on its own."""
+        import uuid
+
+        from contracts.queue import JobQueue
+        from contracts.schemas import BuildJobMessage
+        from contracts.settings import Settings
+
+        store, photoset = self.store(), f"direct-{uuid.uuid4().hex[:6]}"
+        keys = []
+        for name, data in photos.items():
+            keys.append(f"maps/{map_id}/photos/{photoset}/{name}")
+            store.put_bytes(keys[-1], data)
+        job_id = uuid.uuid4().hex
+        msg = BuildJobMessage(job_id=job_id, map_id=map_id, mode="build",
+                              photoset_id=photoset, photo_keys=keys)  # fmt: skip
+        JobQueue(Settings(redis_url=self.env["INDOORNAV_REDIS_URL"])).submit(
+            "build", map_id, msg, job_id=job_id
+        )
+        return job_id
+
     def tail(self, name: str, n: int = 40) -> str:
         lines = self.logs[name].read_text(errors="replace").splitlines()
         return "\n".join(lines[-n:])
 
     def upload(self, map_id: str, photos: list[tuple[str, bytes]], gcp: bytes | None = None,
-               mode: str = "build"):  # fmt: skip
+               mode: str = "build", headers: dict[str, str] | None = None):  # fmt: skip
+        """A contributor's upload (the upload token unless `headers` says otherwise)."""
         import httpx
 
         files = [("photos", (name, data, "image/jpeg")) for name, data in photos]
@@ -133,7 +171,7 @@ class SvcStack:
             files.append(("gcp", ("gcp.csv", gcp, "text/csv")))
         return httpx.post(
             f"{self.base_url}/v1/maps/{map_id}/photosets", files=files, data={"mode": mode},
-            timeout=120,
+            timeout=120, headers=self.upload_headers if headers is None else headers,
         )  # fmt: skip
 
     def wait_job(self, job_id: str, timeout: float = 900.0) -> dict:
@@ -141,7 +179,9 @@ class SvcStack:
 
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            job = httpx.get(f"{self.base_url}/v1/jobs/{job_id}", timeout=10).json()
+            job = httpx.get(
+                f"{self.base_url}/v1/jobs/{job_id}", timeout=10, headers=self.upload_headers
+            ).json()
             if job["state"] in ("succeeded", "failed"):
                 return job
             time.sleep(0.5)
@@ -164,6 +204,10 @@ def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
         "INDOORNAV_S3_BUCKET": "svc-e2e",
         "INDOORNAV_REDIS_URL": redis_url,
         "INDOORNAV_VERSION_POLL_S": "0.2",
+        "INDOORNAV_UPLOAD_TOKEN": SVC_UPLOAD_TOKEN,
+        "INDOORNAV_OPERATOR_TOKEN": SVC_OPERATOR_TOKEN,
+        # Many queries from one address (the tests): the limit has its own tests.
+        "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",
     }
     logs = {"worker": d / "worker.log", "gateway": d / "gateway.log"}
     port = free_port()
@@ -175,12 +219,17 @@ def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
              "--without-gossip", "--without-mingle", "-l", "INFO"],
             cwd=ROOT, env=env, stdout=wlog, stderr=subprocess.STDOUT,
         ))  # fmt: skip
+        # The gateway's own temporary directory: tests check a query photo leaves nothing.
+        (d / "gateway-tmp").mkdir()
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
              "--port", str(port)],
-            cwd=ROOT, env=env, stdout=glog, stderr=subprocess.STDOUT,
+            cwd=ROOT, env={**env, "TMPDIR": str(d / "gateway-tmp")}, stdout=glog,
+            stderr=subprocess.STDOUT,
         ))  # fmt: skip
     stack = SvcStack(f"http://127.0.0.1:{port}", env, logs)
+    stack.gateway_tmp = d / "gateway-tmp"
+    stack.pids = {"worker": procs[0].pid, "gateway": procs[1].pid}
     try:
         wait_port(port, procs[1], "gateway")
         httpx.get(stack.base_url + "/healthz", timeout=10).raise_for_status()
@@ -192,13 +241,15 @@ def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
 
 @pytest.fixture(scope="session")
 def svc_build_job(svc_stack, small_scene) -> dict:
-    """The small scene uploaded (plus one corrupt photo) and its build job queued: the
-    dashboard test watches it run, the end-to-end test uses its map."""
+    """The small scene uploaded (plus one corrupt photo, which the upload refuses and the
+    job reports) and its build job queued: the dashboard test watches it run, the
+    end-to-end test uses its map."""
     photos = [(p.name, p.read_bytes()) for p in sorted((small_scene / "images").glob("*.jpg"))]
     photos.append(("zz_corrupt.jpg", b"\xff\xd8\xff\xe0 this is not a photo"))
     gcp = (small_scene / "ground_truth" / "gcp.csv").read_bytes()
     r = svc_stack.upload("small", photos, gcp=gcp)
     assert r.status_code == 202, r.text
+    assert [x["name"] for x in r.json()["refused"]] == ["zz_corrupt.jpg"], r.text
     return {**r.json(), "photos_sent": len(photos)}
 
 
@@ -241,3 +292,40 @@ def loc_small_bundle(small_scene, tmp_path_factory) -> Path:
     )
     build_index(out)
     return out
+
+
+# --- services in this process (tests/test_security_*.py, tests/test_reliability_*.py) ------
+
+
+@pytest.fixture
+def inproc_app(redis_url, tmp_path, monkeypatch):
+    """A factory of the gateway app in this process (Starlette's TestClient), on a local
+    store under tmp_path and a queue no worker reads (jobs are queued for real and stay
+    there), with INDOORNAV_* overrides: `with inproc_app(MAX_BODY_BYTES="100") as c: ...`.
+    The settings of the process are restored afterwards."""
+    import uuid
+
+    from fastapi.testclient import TestClient
+
+    from services.common import reset_caches
+
+    queue = f"inproc-{uuid.uuid4().hex[:8]}"
+
+    def make(client: tuple[str, int] = ("127.0.0.1", 50000), raise_errors: bool = True,
+             **env: str):  # fmt: skip
+        for k in list(os.environ):
+            if k.startswith("INDOORNAV_"):
+                monkeypatch.delenv(k)
+        base = {"HOME": str(tmp_path / "home"), "REDIS_URL": redis_url, "QUEUE_NAME": queue,
+                "LOCALIZE_RATE_PER_MIN": "0"}  # fmt: skip
+        for k, v in {**base, **env}.items():
+            monkeypatch.setenv(f"INDOORNAV_{k}", v)
+        reset_caches()
+        from services.gateway import create_app
+
+        app = create_app()
+        app.state.queue_name = queue
+        return TestClient(app, client=client, raise_server_exceptions=raise_errors)
+
+    yield make
+    reset_caches()

@@ -20,6 +20,11 @@ FLAGS = [
 ARTIFACTS = Path(__file__).parent / "artifacts"
 
 
+def _signed_in(svc_stack) -> str:
+    """The operator's link fragment: the page moves the token into the tab's session."""
+    return "#token=" + svc_stack.operator_headers["Authorization"].split(" ", 1)[1]
+
+
 @pytest.fixture(scope="module")
 def browser():
     sync_api = pytest.importorskip("playwright.sync_api")
@@ -35,7 +40,8 @@ def browser():
 def test_dashboard_follows_the_build_and_draws_the_map(browser, svc_stack, svc_build_job):
     job_id = svc_build_job["job_id"]
     page = browser.new_page(viewport={"width": 1280, "height": 900})
-    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}")
+    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}{_signed_in(svc_stack)}")
+    assert "#token" not in page.url  # taken out of the address bar (and its history)
     samples: list[tuple[str, float, str]] = []
     shot_running = False
     deadline = time.monotonic() + 900
@@ -85,14 +91,32 @@ def test_dashboard_follows_the_build_and_draws_the_map(browser, svc_stack, svc_b
 
 
 def test_dashboard_shows_why_a_job_failed(browser, svc_stack):
-    r = svc_stack.upload("broken", [("0001.jpg", b"\xff\xd8\xff not a photo")])
-    assert r.status_code == 202, r.text
-    job_id = r.json()["job_id"]
+    # A photo damaged in the store (the upload would have refused it): the worker says why.
+    job_id = svc_stack.submit_stored("broken", {"0001.jpg": b"\xff\xd8\xff not a photo"})
     page = browser.new_page(viewport={"width": 1280, "height": 700})
-    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}")
+    page.goto(f"{svc_stack.base_url}/dashboard/jobs/{job_id}{_signed_in(svc_stack)}")
     page.wait_for_selector("[data-state='failed']", timeout=120_000)
     page.wait_for_selector("#error")
     assert "no readable photo" in page.inner_text("#error")
     assert "skipped 0001.jpg" in page.inner_text("#log")
+    assert page.is_visible("#retry") and not page.is_visible("#cancel")
     page.screenshot(path=ARTIFACTS / "dashboard_job_failed.png", full_page=True)
+    page.close()
+
+
+def test_dashboard_asks_for_the_operator_token(browser, svc_stack):
+    """Without the token the dashboard shows no data and asks for it; a wrong one is
+    refused; the right one, typed in, opens the job list."""
+    page = browser.new_page(viewport={"width": 1280, "height": 700})
+    page.goto(f"{svc_stack.base_url}/dashboard/")
+    page.wait_for_selector("#signin")
+    assert "needs the operator token" in page.inner_text("#signin")
+    page.fill("#tokeninput", "not-the-token")
+    page.click("#tokenform button")
+    page.wait_for_selector("#signin")
+    assert "not the operator token" in page.inner_text("#signin")
+    page.fill("#tokeninput", svc_stack.operator_headers["Authorization"].split(" ", 1)[1])
+    page.click("#tokenform button")
+    page.wait_for_selector("tr[data-job]", timeout=30_000)
+    page.screenshot(path=ARTIFACTS / "dashboard_signin.png", full_page=True)
     page.close()

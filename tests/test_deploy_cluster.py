@@ -67,19 +67,27 @@ def cluster(redis_url, s3_endpoint, tmp_path_factory):
         c.stop()
 
 
+def _contributor() -> dict[str, str]:
+    """The upload token the cluster's services read (their environment is this one's)."""
+    from contracts.settings import Settings
+
+    return {"Authorization": f"Bearer {Settings().upload_token.get_secret_value()}"}
+
+
 def _upload(api: str, map_id: str, photos: list[Path], gcp: Path | None = None) -> str:
     files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
     if gcp is not None:
         files.append(("gcp", ("gcp.csv", gcp.read_bytes(), "text/csv")))
     r = httpx.post(
-        f"{api}/v1/maps/{map_id}/photosets", files=files, data={"mode": "build"}, timeout=120
-    )
+        f"{api}/v1/maps/{map_id}/photosets", files=files, data={"mode": "build"}, timeout=120,
+        headers=_contributor(),
+    )  # fmt: skip
     assert r.status_code == 202, r.text
     return r.json()["job_id"]
 
 
 def _job(api: str, job_id: str) -> dict:
-    return httpx.get(f"{api}/v1/jobs/{job_id}", timeout=10).json()
+    return httpx.get(f"{api}/v1/jobs/{job_id}", timeout=10, headers=_contributor()).json()
 
 
 def _wait(cluster, job_id: str, states: tuple[str, ...], timeout: float) -> dict:

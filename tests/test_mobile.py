@@ -90,7 +90,8 @@ def mobile_map(svc_stack, svc_built_map, small_scene) -> dict:
         {"id": "m-exit", "name": "Emergency exit", "position": [b.x, 0.0, b.y]},
     ]
     for poi in pois:
-        r = httpx.post(f"{base}/v1/maps/{m}/pois", json=poi, timeout=30)
+        r = httpx.post(f"{base}/v1/maps/{m}/pois", json=poi, timeout=30,
+                       headers=svc_stack.operator_headers)  # fmt: skip
         assert r.status_code == 201, r.text
     good = []
     for q in _queries(small_scene, "mapping", "lighting"):

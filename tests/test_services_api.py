@@ -1,5 +1,6 @@
 """The HTTP API on a real stack (Redis, S3 server, Celery worker, uvicorn): bad input gets
-a clear 4xx, photos are stored before the 202, a failed job says why."""
+a clear 4xx, photos are stored before the 202, a failed job says why. The `api` client
+is an operator's (the operator token); access itself: tests/test_security_access.py."""
 
 from __future__ import annotations
 
@@ -21,13 +22,14 @@ def _jpeg(seed: int = 0) -> bytes:
 
 @pytest.fixture(scope="module")
 def api(svc_stack):
-    with httpx.Client(base_url=svc_stack.base_url, timeout=60) as c:
+    with httpx.Client(
+        base_url=svc_stack.base_url, timeout=60, headers=svc_stack.operator_headers
+    ) as c:
         yield c
 
 
 def _store(svc_stack) -> S3Store:
-    e = svc_stack.env
-    return S3Store(e["INDOORNAV_S3_ENDPOINT"], "test", "test", e["INDOORNAV_S3_BUCKET"])
+    return svc_stack.store()
 
 
 def test_upload_refuses_bad_input(svc_stack, api):
@@ -36,6 +38,8 @@ def test_upload_refuses_bad_input(svc_stack, api):
     assert r.status_code == 400 and "invalid map id" in r.json()["detail"]
     r = svc_stack.upload("m1", [("notes.txt", b"hello")])
     assert r.status_code == 415 and "JPEG and PNG" in r.json()["detail"]
+    r = svc_stack.upload("m1", [("a.jpg", b"\xff\xd8\xff\xe0 not a photo")])
+    assert r.status_code == 400 and "a.jpg: unreadable JPEG" in r.json()["detail"]
     r = svc_stack.upload("m1", ok + ok)
     assert r.status_code == 400 and "duplicate" in r.json()["detail"]
     r = svc_stack.upload("m1", ok, gcp=b"name,x,y\nq,1,2\n")
@@ -45,24 +49,48 @@ def test_upload_refuses_bad_input(svc_stack, api):
     r = svc_stack.upload("never-built", ok, mode="grow")
     assert r.status_code == 409 and "mode=build" in r.json()["detail"]
     r = api.post("/v1/maps/m1/photosets", data={"mode": "build"})
-    assert r.status_code == 422  # no photos part at all
+    assert r.status_code == 415  # a form without files: not multipart/form-data
+    r = api.post("/v1/maps/m1/photosets", files={"mode": (None, "build")})
+    assert r.status_code == 422  # multipart, but no photos part at all
     assert not list(_store(svc_stack).list("maps/m1/"))  # nothing refused was stored
 
 
-def test_failed_job_says_why_and_photos_were_stored_first(svc_stack, api):
-    photos = [("0001.jpg", b"\xff\xd8\xff garbage"), ("0002.jpg", b"\xff\xd8\xff truncated")]
-    r = svc_stack.upload("corrupt-only", photos)
+def test_bad_photos_are_refused_the_rest_stored_first(svc_stack, api):
+    """One bad photo costs only itself: it is refused with its reason, the others are
+    stored before the 202 and the job reports the refused one."""
+    photos = [
+        ("0001.jpg", _jpeg(3)),
+        ("0002.jpg", b"\xff\xd8\xff truncated"),
+        ("0003.jpg", _jpeg(4)),
+    ]
+    r = svc_stack.upload("mixed-set", photos)
     assert r.status_code == 202, r.text
     body = r.json()
-    store = _store(svc_stack)
-    keys = list(store.list(f"maps/corrupt-only/photos/{body['photoset_id']}/"))
-    assert [k.rsplit("/", 1)[1] for k in keys] == ["0001.jpg", "0002.jpg"]
-    job = svc_stack.wait_job(body["job_id"], timeout=120)
+    assert [(x["name"], x["status"]) for x in body["refused"]] == [("0002.jpg", 400)]
+    assert body["photos"] == 2
+    keys = list(_store(svc_stack).list(f"maps/mixed-set/photos/{body['photoset_id']}/"))
+    assert [k.rsplit("/", 1)[1] for k in keys] == ["0001.jpg", "0003.jpg"]
+    job = svc_stack.wait_job(body["job_id"], timeout=300)
+    assert any("skipped 0002.jpg: refused at upload" in line for line in job["log"]), job["log"]
+    # Two 64x48 noise photos make no map: the job fails, and says why.
+    assert job["state"] == "failed" and job["error"], job
+
+
+def test_failed_job_says_why(svc_stack, api):
+    """Photos damaged in the store (past the upload's checks): the worker skips each with
+    its reason and fails the job, saying why."""
+    whole = _jpeg()
+    job_id = svc_stack.submit_stored(
+        "corrupt-only",
+        {"0001.jpg": b"\xff\xd8\xff garbage", "0002.jpg": whole[: len(whole) * 3 // 4]},
+    )
+    job = svc_stack.wait_job(job_id, timeout=120)
     assert job["state"] == "failed"
     assert "no readable photo" in job["error"]
     assert any("skipped 0001.jpg" in line for line in job["log"])
+    assert any("skipped 0002.jpg: truncated" in line for line in job["log"]), job["log"]
     listed = api.get("/v1/jobs", params={"map": "corrupt-only"}).json()["jobs"]
-    assert [j["job_id"] for j in listed] == [body["job_id"]]
+    assert [j["job_id"] for j in listed] == [job_id]
 
 
 def test_unknown_things_are_404(api):
@@ -78,7 +106,7 @@ def test_localize_refuses_non_photos(api):
     assert r.status_code == 415
     r = api.post("/v1/maps/nope/localize", files={"image": ("q.jpg", b"", "image/jpeg")})
     assert r.status_code == 400
-    assert api.post("/v1/maps/nope/localize").status_code == 422
+    assert api.post("/v1/maps/nope/localize").status_code == 415  # no multipart body
 
 
 def test_route_body_is_checked(api):

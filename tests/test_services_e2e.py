@@ -16,7 +16,6 @@ from shapely.geometry import shape
 
 from contracts.queue import TASK_BUILD, make_celery
 from contracts.settings import Settings
-from contracts.storage import S3Store
 
 pytestmark = pytest.mark.slow
 
@@ -27,7 +26,10 @@ MAP = "small"
 
 @pytest.fixture(scope="module")
 def api(svc_stack):
-    with httpx.Client(base_url=svc_stack.base_url, timeout=120) as c:
+    """An operator's client (map statistics, POIs, navigation rebuilds need the token)."""
+    with httpx.Client(
+        base_url=svc_stack.base_url, timeout=120, headers=svc_stack.operator_headers
+    ) as c:
         yield c
 
 
@@ -46,13 +48,13 @@ def _localize(api, scene, q: dict) -> dict:
 def test_build_localize_route(api, svc_built_map, svc_build_job, small_scene):
     result = svc_built_map["result"]
     version = result["version"]
-    # The corrupt photo was reported and skipped, not fatal.
+    # The corrupt photo was refused at upload and reported by the job, not fatal.
     assert any(s["name"] == "zz_corrupt.jpg" for s in result["photos_skipped"])
     assert any("skipped zz_corrupt.jpg" in line for line in svc_built_map["log"])
 
     m = api.get(f"/v1/maps/{MAP}").json()
     assert m["current_version"] == version
-    assert m["photos_uploaded"] == svc_build_job["photos_sent"]
+    assert m["photos_uploaded"] == svc_build_job["photos_sent"] - 1  # all but the refused one
     assert m["stats"]["photos_registered"] >= 40 and m["stats"]["metric"] is True
 
     # A photo of a room that was never mapped: not found, with a reason.
@@ -132,7 +134,7 @@ def test_redelivered_job_is_not_redone(api, svc_stack, svc_built_map):
     """Acks are late, so a message may come twice: the second delivery republishes nothing."""
     before = [v["version"] for v in api.get(f"/v1/maps/{MAP}").json()["versions"]]
     e = svc_stack.env
-    store = S3Store(e["INDOORNAV_S3_ENDPOINT"], "test", "test", e["INDOORNAV_S3_BUCKET"])
+    store = svc_stack.store()
     photoset = svc_built_map["result"]["photoset_id"]
     manifest = json.loads(store.get_bytes(f"maps/{MAP}/photosets/{photoset}/manifest.json"))
     manifest.pop("uploaded_at")
