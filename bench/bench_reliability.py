@@ -303,6 +303,7 @@ def main() -> int:
                     "note": "2-core machine shared with other work during the run; "
                             "client and server on the same machine (loopback)"},
         "scene": str(args.scene),
+        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
     }  # fmt: skip
     map_id = "bench-reliability"
     try:
@@ -364,6 +365,7 @@ def main() -> int:
         if args.keep is None:
             shutil.rmtree(home, ignore_errors=True)
 
+    results["loadavg_at_end"] = [round(x, 2) for x in os.getloadavg()]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(results, indent=2))
     L, R = results["localize"], results["route"]
