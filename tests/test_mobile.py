@@ -418,3 +418,48 @@ def test_accessible_labels_contrast_focus_and_installable(
     assert page.evaluate("document.documentElement.scrollWidth") <= 412
     page.screenshot(path=SHOTS / "14_start_412x915.png", full_page=True)
     ctx.close()
+
+
+def test_an_api_key_comes_with_the_link(phone_browser, svc_stack, mobile_map, small_scene):
+    """Services that need an API key (INDOORNAV_API_KEY): the page sends the key its link
+    carries (/app/?map=...#key=...) and locates; without it, it says what is missing."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT, free_port, stop_proc, wait_port
+
+    key = "mobile-test-api-key-0001"
+    port = free_port()
+    log = open(svc_stack.logs["gateway"].with_name("gateway-key.log"), "wb")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
+         "--port", str(port)],
+        cwd=ROOT, env={**svc_stack.env, "INDOORNAV_API_KEY": key}, stdout=log,
+        stderr=subprocess.STDOUT,
+    )  # fmt: skip
+    try:
+        wait_port(port, proc, "gateway with an API key")
+        base, m = f"http://127.0.0.1:{port}", mobile_map["map"]
+        page = _phone(phone_browser)
+        page.goto(f"{base}/app/?map={m}")
+        page.wait_for_selector("#status[data-kind='error']")
+        assert "needs a key" in page.inner_text("#status")
+        page.close()
+
+        page = _phone(phone_browser)
+        sent: list[str | None] = []
+        page.on("request", lambda r: sent.append(r.headers.get("x-api-key"))
+                if "/v1/" in r.url else None)  # fmt: skip
+        page.goto(f"{base}/app/?map={m}#key={key}")
+        dest = mobile_map["dest"]
+        page.wait_for_selector(f"#places button[data-poi='{dest['id']}']", state="attached")
+        _locate(page, small_scene, mobile_map["good"][0])
+        page.wait_for_selector("#screen-here:not([hidden])", timeout=120_000)
+        _wait_idle(page)
+        assert sent and all(h == key for h in sent), sent
+        assert page.evaluate("localStorage.length + sessionStorage.length") == 0
+        assert not page.errors
+        page.close()
+    finally:
+        stop_proc(proc, timeout=30)
+        log.close()

@@ -279,6 +279,53 @@ def test_worker_killed_mid_build_job_retried_no_partial_version(faults, small_sc
     assert mapbundle.current(store, "killed") == "0001"
 
 
+_SLOW_PUBLISH = """
+import sys, time
+from contracts.storage import S3Store
+from pipeline import mapbundle
+
+class Slow(S3Store):  # the real store, each write followed by a pause (a slow link)
+    def put_file(self, key, path):
+        super().put_file(key, path); print(key, flush=True); time.sleep(0.4)
+    def put_bytes(self, key, data):
+        super().put_bytes(key, data); print(key, flush=True); time.sleep(0.4)
+
+endpoint, map_id, bundle = sys.argv[1:4]
+mapbundle.publish(Slow(endpoint, "test", "test", "faults"), map_id, bundle)
+"""
+
+
+def test_publish_killed_midway_leaves_no_visible_version(faults, small_scene, tmp_path):
+    """A process publishing a version is SIGKILLed after a few of its objects: readers
+    see no version at all; publishing again makes the next number, whole."""
+    store = faults.store()
+    if mapbundle.current(store, "killed") is None:  # run alone: make the map first
+        if not any(w.poll() is None for w in faults.workers):
+            faults.start_worker("worker-b")
+        r = _upload(faults.base, "killed", _photos(small_scene, 0, 14))
+        _wait(faults, r.json()["job_id"], lambda j: j["state"] == "succeeded", 420, "build")
+    bundle = mapbundle.fetch(store, "killed", None, tmp_path / "bundle")
+    watch = VersionWatch(store, "half")
+    watch.start()
+    pub = subprocess.Popen(
+        [sys.executable, "-c", _SLOW_PUBLISH, f"127.0.0.1:{faults.s3_port}", "half", str(bundle)],
+        cwd=ROOT, env=faults.env, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    written = [pub.stdout.readline().strip() for _ in range(3)]
+    pub.kill()
+    pub.wait(10)
+    time.sleep(1.0)  # a few more reads by the watcher
+    assert all(k.startswith("maps/half/versions/0001/") for k in written), written
+    assert len(list(store.list("maps/half/versions/0001/"))) >= 3  # half of it is there
+    assert mapbundle.versions(store, "half") == [] and mapbundle.current(store, "half") is None
+    assert mapbundle.publish(store, "half", bundle) == "0002"  # the retry: a new number
+    time.sleep(1.0)
+    watch.stop.set()
+    watch.join(5)
+    assert watch.partial == [], watch.partial
+    assert watch.seen == {"0002"} and mapbundle.versions(store, "half") == ["0002"]
+
+
 def test_redis_restart_mid_job_loses_no_job(faults, small_scene):
     """Restart Redis while one job runs and another waits in the queue: both finish,
     with their records (state, log) intact."""
