@@ -194,7 +194,7 @@ def main() -> int:
         ap.error("give --bundle or --model: a reconstructed, geo-referenced model of the scene")
     rec = pycolmap.Reconstruction(str(model))
     params = NavigationParams()
-    points, centers = cloud_from_reconstruction(rec, params)
+    points, centers, view_dirs = cloud_from_reconstruction(rec, params, with_view_dirs=True)
     views = views_from_reconstruction(rec)
     print(
         f"model {model}: {len(rec.images)} photos, {len(rec.points3D)} points, {len(points)} used"
@@ -205,7 +205,7 @@ def main() -> int:
     bundle = ROOT / "data" / "navbench" / scene.name  # git-ignored: artefacts are MBs
     pois = scene_pois(boxes, true_walk, centers[0, [0, 2]])
     report = build_navigation(bundle, points=points, camera_centers=centers, views=views,
-                              pois=pois, params=params)  # fmt: skip
+                              view_dirs=view_dirs, pois=pois, params=params)  # fmt: skip
     nav = Navigation.load(bundle)
     q = plan_quality(boundary, true_walk, nav.boundary, nav.walkable)
 

@@ -56,8 +56,10 @@ class NavigationParams:
     min_triangulation_deg: float = 0.0
 
 
-def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.ndarray]:
-    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction.
+def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = False):
+    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction, and with
+    `with_view_dirs` also each point's mean viewing direction in plan (N, 2; unit vectors
+    from its cameras towards it).
 
     Only points seen by `min_track_length` photos, within `max_reprojection_error_px`,
     and (when `min_triangulation_deg` > 0) triangulated from rays at least that far apart.
@@ -66,7 +68,7 @@ def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.
     meant for came from well-spread photos (they are trimmed in the floor plan)."""
     centers = {iid: im.projection_center() for iid, im in rec.images.items() if im.has_pose}
     cos_max = np.cos(np.radians(p.min_triangulation_deg))
-    pts = []
+    pts, dirs = [], []
     for pt in rec.points3D.values():
         if pt.track.length() < p.min_track_length or pt.error > p.max_reprojection_error_px:
             continue
@@ -78,7 +80,13 @@ def cloud_from_reconstruction(rec, p: NavigationParams) -> tuple[np.ndarray, np.
         if float((u @ u.T).min()) > cos_max:
             continue
         pts.append(pt.xyz)
-    return np.array(pts).reshape(-1, 3), np.array(list(centers.values())).reshape(-1, 3)
+        d = u[:, [0, 2]].mean(axis=0)
+        dirs.append(d / (np.linalg.norm(d) + 1e-12))
+    points = np.array(pts).reshape(-1, 3)
+    cams = np.array(list(centers.values())).reshape(-1, 3)
+    if with_view_dirs:
+        return points, cams, np.array(dirs).reshape(-1, 2)
+    return points, cams
 
 
 def build_navigation(
@@ -87,6 +95,7 @@ def build_navigation(
     points: np.ndarray | None = None,
     camera_centers: np.ndarray | None = None,
     views: Views | None = None,
+    view_dirs: np.ndarray | None = None,
     pois: list[dict] | None = None,
     params: NavigationParams | None = None,
     force: bool = True,
@@ -123,7 +132,7 @@ def build_navigation(
         if not model.is_dir():
             raise FloorplanError(f"{src} has no model/ and no cloud was given")
         rec = pycolmap.Reconstruction(str(model))
-        points, cams = cloud_from_reconstruction(rec, p)
+        points, cams, view_dirs = cloud_from_reconstruction(rec, p, with_view_dirs=True)
         if camera_centers is None:
             camera_centers = cams
         if views is None:
@@ -133,7 +142,7 @@ def build_navigation(
         raise FloorplanError("camera positions are needed with a given cloud")
 
     t = time.perf_counter()
-    fp = build_floorplan(points, camera_centers, p.floorplan)
+    fp = build_floorplan(points, camera_centers, p.floorplan, view_dirs=view_dirs)
     timings["floorplan"] = time.perf_counter() - t
     write_geojson(fp, root / FLOORPLAN)
     (root / OBSTACLES_OBJ).write_text(

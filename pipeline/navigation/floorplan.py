@@ -90,6 +90,17 @@ class FloorplanParams:
     # such clusters leave C shapes that routes cut through: on the small scene's
     # reconstruction the obstacle IoU was 0.45 at 0.3 and 0.53 at 1.0.
     hull_ratio: float = 1.0
+    # ... but no hull edge longer than this (m), so that a long thin cluster along a wall is
+    # not closed into a wedge over the floor (full-1's reconstruction: walkable IoU 0.835
+    # with convex hulls only), and then a closing (buffer out and back in, m) that fills
+    # the notches such a hull cuts into a table. 0: convex hulls only.
+    obstacle_hull_edge_m: float = 1.0
+    hull_close_m: float = 0.5
+    # An obstacle whose points form a strip at most thin_m deep, seen from one side only,
+    # is the face of something solid: it is extended by thin_depth_m away from the cameras
+    # (the small scene's walk saw one face of a 0.5 m pillar; 0: off).
+    thin_m: float = 0.15
+    thin_depth_m: float = 0.4
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
@@ -117,6 +128,8 @@ class Obstacle:
     polygon: Polygon
     height_m: float
     n_points: int
+    # Mean plan direction from the cameras towards its points, when known.
+    view_dir: tuple[float, float] | None = None
 
 
 @dataclass
@@ -200,7 +213,8 @@ def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> f
     """Height of the ceiling layer, or +inf when the cloud has none.
 
     The ceiling is the densest 5 cm height bin above the highest camera (plus 0.3 m) that
-    holds at least 2% of the points; without such a bin the cloud simply has no ceiling."""
+    holds at least 2% of the points and has few points above it; without such a bin the
+    cloud simply has no ceiling."""
     lo = float(cam_y.max()) + 0.3
     above = y[y > lo]
     if len(above) < 0.02 * len(y) or len(above) < 50:
@@ -212,7 +226,59 @@ def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> f
     k = int(np.argmax(hist))
     if hist[k] < 0.02 * len(y):
         return float("inf")
+    # A ceiling is the top of the room: a dense layer with more points well above it is
+    # the top of the shelves or of the wall posters (a cloud whose photos hardly look up:
+    # the small scene's walk put its "ceiling" at 2.12 m of 3 m and removed a pillar).
+    if (above > edges[k + 1] + 0.15).sum() > 0.1 * hist[k]:
+        return float("inf")
     return float(edges[k])
+
+
+def _extrude_thin(obstacles: list, room: Polygon, p: FloorplanParams) -> int:
+    """A photo map often sees a solid thing from one side only (a pillar passed on one
+    side): its points are a strip no deeper than `thin_m`. Something stands behind such a
+    face, so the strip is extended by `thin_depth_m` away from the cameras that saw it
+    (the obstacle's mean viewing direction). Returns how many were extended."""
+    n = 0
+    for k, o in enumerate(obstacles):
+        if o.view_dir is None:
+            continue
+        rect = o.polygon.minimum_rotated_rectangle
+        if not isinstance(rect, Polygon) or rect.is_empty:
+            continue
+        c = np.asarray(rect.exterior.coords)[:4]
+        e1, e2 = c[1] - c[0], c[2] - c[1]
+        long_, short = (e1, e2) if np.linalg.norm(e1) >= np.linalg.norm(e2) else (e2, e1)
+        if np.linalg.norm(short) > p.thin_m or np.linalg.norm(long_) < 2 * p.thin_m:
+            continue
+        normal = np.array([-long_[1], long_[0]]) / np.linalg.norm(long_)
+        facing = float(np.dot(o.view_dir, normal))
+        if abs(facing) < 0.3:  # seen edge-on: no side to extend to
+            continue
+        away = normal * np.sign(facing)
+        slab = shapely.convex_hull(shapely.multipoints(np.vstack([c, c + away * p.thin_depth_m])))
+        poly = _as_polygon(shapely.union_all([o.polygon, slab]).intersection(room))
+        if isinstance(poly, Polygon) and not poly.is_empty:
+            obstacles[k] = Obstacle(poly, o.height_m, o.n_points, o.view_dir)
+            n += 1
+    return n
+
+
+def _edge_ratio(pts: np.ndarray, max_edge_m: float) -> float | None:
+    """The shapely/GEOS concave-hull ratio that keeps hull edges up to `max_edge_m`: GEOS
+    takes the limit as a share of the Delaunay triangulation's edge-length range. None when
+    the points are degenerate (collinear)."""
+    from scipy.spatial import Delaunay, QhullError
+
+    try:
+        tri = Delaunay(pts)
+    except (QhullError, ValueError):
+        return None
+    s = tri.simplices
+    e = np.vstack([s[:, [0, 1]], s[:, [1, 2]], s[:, [2, 0]]])
+    lengths = np.linalg.norm(pts[e[:, 0]] - pts[e[:, 1]], axis=1)
+    lo, hi = float(lengths.min()), float(lengths.max())
+    return float(np.clip((max_edge_m - lo) / max(hi - lo, 1e-9), 0.0, 1.0))
 
 
 def _room_outline(cells: np.ndarray, p: FloorplanParams) -> Polygon:
@@ -222,14 +288,9 @@ def _room_outline(cells: np.ndarray, p: FloorplanParams) -> Polygon:
     A hull edge that cuts a corner of the rectangle is either a real wall (an L-shaped
     room: points all along it) or a bridge over walls without features (points only at its
     ends). Bridged pieces are filled, real walls kept."""
-    from scipy.spatial import Delaunay
 
-    tri = Delaunay(cells)
-    e = np.vstack([tri.simplices[:, [0, 1]], tri.simplices[:, [1, 2]], tri.simplices[:, [2, 0]]])
-    lengths = np.linalg.norm(cells[e[:, 0]] - cells[e[:, 1]], axis=1)
-    lo, hi = float(lengths.min()), float(lengths.max())
-    # GEOS takes the limit as a ratio of the triangulation's edge-length range.
-    ratio = float(np.clip((p.room_hull_edge_m - lo) / max(hi - lo, 1e-9), 0.0, 1.0))
+    ratio = _edge_ratio(cells, p.room_hull_edge_m)
+    ratio = 1.0 if ratio is None else ratio
     hull = _largest(_as_polygon(shapely.concave_hull(shapely.multipoints(cells), ratio=ratio)))
     rect = shapely.orient_polygons(hull.minimum_rotated_rectangle)
     gaps = _as_polygon(rect.difference(hull))
@@ -297,8 +358,11 @@ def build_floorplan(
     points: np.ndarray,
     camera_centers: np.ndarray,
     params: FloorplanParams | None = None,
+    view_dirs: np.ndarray | None = None,
 ) -> Floorplan:
-    """Floor plan from world-frame points (N, 3) and camera centres (M, 3)."""
+    """Floor plan from world-frame points (N, 3) and camera centres (M, 3); `view_dirs`
+    (N, 2), each point's mean viewing direction in plan, lets a face seen from one side
+    stand for the solid behind it (FloorplanParams.thin_m)."""
     p = params or FloorplanParams()
     t0 = time.perf_counter()
     points = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -307,7 +371,14 @@ def build_floorplan(
         raise FloorplanError(f"{len(points)} points: too few for a floor plan (need 100)")
     if len(cams) == 0:
         raise FloorplanError("no camera positions: the free space cannot be inferred")
-    points = points[np.isfinite(points).all(axis=1)]
+    finite = np.isfinite(points).all(axis=1)
+    vdir = None
+    if view_dirs is not None:
+        vdir = np.asarray(view_dirs, dtype=float).reshape(-1, 2)
+        if len(vdir) != len(points):
+            raise FloorplanError(f"{len(vdir)} view directions for {len(points)} points")
+        vdir = vdir[finite]
+    points = points[finite]
     stats: dict = {"points_in": int(len(points))}
 
     # A photo registered with a wrong pose (a structure-less fallback can place one
@@ -326,6 +397,7 @@ def build_floorplan(
     keep &= ~far
     stats["outliers_removed"] = int((~keep).sum())
     points = points[keep]
+    vdir = vdir[keep] if vdir is not None else None
     # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
     # y = 0, but a few centimetres off would turn the whole floor into obstacles.
     floor_y = _estimate_floor(points[:, 1], p)
@@ -363,10 +435,12 @@ def build_floorplan(
 
     cand = not_ceiling & ~floor & ~near_cam & (y < p.max_obstacle_height_m)
     cxz, cy = xz[cand], y[cand]
+    cvd = vdir[cand] if vdir is not None else None
     # Wall points: those in a band along the outline. They define the room, not obstacles.
     dist_to_ring = shapely.distance(ring, shapely.points(cxz))
     interior = dist_to_ring > p.wall_band_m
     cxz, cy = cxz[interior], cy[interior]
+    cvd = cvd[interior] if cvd is not None else None
     stats["wall_points"] = int((~interior).sum())
     # The hull runs along the outermost wall samples; the wall surface is where they are
     # dense, so move the outline in by the median depth of the wall band.
@@ -377,6 +451,7 @@ def build_floorplan(
     dense = _kth_neighbor_distance(cKDTree(cxz), cxz, p.min_neighbors) <= p.density_radius_m
     stats["sparse_removed"] = int((~dense).sum())
     cxz, cy = cxz[dense], cy[dense]
+    cvd = cvd[dense] if cvd is not None else None
 
     obstacles: list[Obstacle] = []
     if len(cxz) >= p.min_points:
@@ -402,15 +477,35 @@ def build_floorplan(
                 ]
             cell_pts, _, _ = _grid_cells(members, p.grid_m)
             hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
+            if p.obstacle_hull_edge_m and len(cell_pts) >= 4:
+                # A cluster that follows a wall (a row of cabinets, posters seen off the
+                # wall) is long and thin: its full hull is a wedge across the floor. Hull
+                # edges up to obstacle_hull_edge_m follow it; a closing by
+                # hull_close_m then fills the notches such a hull cuts into a sparsely
+                # sampled table or chair.
+                ratio = _edge_ratio(cell_pts, p.obstacle_hull_edge_m)
+                if ratio is not None:
+                    hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=ratio)
+                    if p.hull_close_m > 0:
+                        hull = hull.buffer(p.hull_close_m, quad_segs=4).buffer(
+                            -p.hull_close_m, quad_segs=4
+                        )
             # Half a cell plus the margin: cells are centres of p.grid_m squares.
             poly = _as_polygon(hull.buffer(p.grid_m / 2 + p.obstacle_margin_m, quad_segs=2))
             poly = _as_polygon(poly.intersection(room)).simplify(p.simplify_m)
             if poly.is_empty or poly.area < 1e-3:
                 continue
             h = float(np.percentile(cy[point_label == c], 95))
+            vd = None
+            if cvd is not None:
+                m = cvd[point_label == c].mean(axis=0)
+                if np.linalg.norm(m) > 0.5:  # the cameras agree on a side
+                    vd = tuple(float(v) for v in m / np.linalg.norm(m))
             for part in getattr(poly, "geoms", [poly]):
-                obstacles.append(Obstacle(part, h, int(pts_per[c])))
+                obstacles.append(Obstacle(part, h, int(pts_per[c]), vd))
     stats["clusters"] = len(obstacles)
+    if p.thin_depth_m > 0:
+        stats["thin_extruded"] = _extrude_thin(obstacles, room, p)
 
     blocked = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
     walkable = _as_polygon(room.difference(blocked))
