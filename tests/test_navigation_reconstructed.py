@@ -44,7 +44,9 @@ def test_floorplan_from_reconstruction(nav_rec_bundle, small_scene):
     # sides, a table top), most of them to at least 60% of their footprint.
     ours = nav.boundary.difference(nav.walkable)
     covered = [ours.intersection(o).area / o.area for o, _ in obstacles]
-    low = [(round(c, 3), o.bounds) for c, (o, _) in zip(covered, obstacles) if c < 0.25]
+    low = [
+        (round(c, 3), o.bounds) for c, (o, _) in zip(covered, obstacles, strict=True) if c < 0.25
+    ]
     assert not low, low
     assert sum(c >= 0.6 for c in covered) >= len(covered) - 3, covered
 

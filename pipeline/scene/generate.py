@@ -296,7 +296,10 @@ def generate(
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
         if (meta.get("schema"), meta.get("generator"), meta.get("seed"), meta.get("size")) == (
-            SCHEMA, GENERATOR, seed, size
+            SCHEMA,
+            GENERATOR,
+            seed,
+            size,
         ):
             _log(f"scene: reusing the render in {out}")
             return meta

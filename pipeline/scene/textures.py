@@ -193,10 +193,14 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
         # them three photos taken 15 degrees apart near a wall shared only bare paint, and an
         # incremental mapper could not carry the model round a corner (full-1, generator 1).
         k = x + 0.05
-        while k < x + gap - 0.2 and not any(a - 0.1 < k + 0.2 and k < b + 0.1 for a, b in blank_spans):
+        while k < x + gap - 0.2 and not any(
+            a - 0.1 < k + 0.2 and k < b + 0.1 for a, b in blank_spans
+        ):
             nw = rng.uniform(0.1, min(0.3, x + gap - k - 0.05))
-            item = sign(rng, nw, rng.uniform(0.08, 0.15), ppm) if rng.random() < 0.5 else poster(
-                rng, nw, rng.uniform(0.12, 0.3), ppm
+            item = (
+                sign(rng, nw, rng.uniform(0.08, 0.15), ppm)
+                if rng.random() < 0.5
+                else poster(rng, nw, rng.uniform(0.12, 0.3), ppm)
             )
             paste(img, item, int(k * ppm), int(rng.uniform(0.8, 1.9) * ppm))
             k += nw + rng.uniform(0.05, 0.2)

@@ -75,7 +75,9 @@ class Walker:
         step = TURN_WALK if along is not None else 0.0
         ux, uz = along if along is not None else (0.0, 0.0)
         for k in range(1, n + 1):
-            self.shoot(x + ux * step * k, z + uz * step * k, angle_wrap(start + delta * k / n), segment)
+            self.shoot(
+                x + ux * step * k, z + uz * step * k, angle_wrap(start + delta * k / n), segment
+            )
         return step * n
 
     def walk(
