@@ -179,11 +179,17 @@ def part_features(scene, work, truth):
     return rows
 
 
-def part_scaling(scene, work, truth, sizes):
+def part_scaling(scene, work, truth, sizes, keep: Path | None = None):
+    """`keep`: where to copy the bundle of the build of all photos (for the navigation and
+    localisation benchmarks), instead of building it a second time."""
     rows = []
     for n in sizes:
         d, gcp, k = subset(scene, n or None, work)
         rows.append(run(d, work / "b", gcp, BuildOptions(), truth, label=f"first {k}"))
+        if keep is not None and not n:
+            shutil.rmtree(keep, ignore_errors=True)
+            shutil.copytree(work / "b", keep)
+            print(f"  kept the bundle of all photos in {keep}", file=sys.stderr)
     return rows
 
 
@@ -304,6 +310,7 @@ def main() -> int:
     ap.add_argument("--parts", default="features,scaling,pairs,grow,robust,datasets")
     ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--keep-all", help="copy the bundle of the all-photos build here")
     args = ap.parse_args()
     scene = Path(args.scene)
     truth = truth_of(scene)
@@ -327,7 +334,8 @@ def main() -> int:
                 # one size at a time, saved as it ends; rows of other sizes from an earlier
                 # run are kept
                 for n in [int(x) for x in args.sizes.split(",")]:
-                    row = part_scaling(scene, work, truth, [n])[0]
+                    keep = Path(args.keep_all) if args.keep_all else None
+                    row = part_scaling(scene, work, truth, [n], keep)[0]
                     rows = [x for x in results.get("scaling", []) if x["photos"] != row["photos"]]
                     results["scaling"] = sorted(rows + [row], key=lambda x: x["photos"])
                     save(results, out)

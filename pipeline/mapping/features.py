@@ -21,8 +21,9 @@ from pipeline import parallel
 @dataclass(frozen=True)
 class FeatureOptions:
     # Matching time grows with the square of the feature count. 2048 at <= 1024 px keeps a
-    # pair at ~25 ms on one idle core (measured on the TUM photos); the sweep that should
-    # settle it (bench_mapping.py --parts features) has not been run to its end yet.
+    # pair at ~25 ms on one idle core (measured on the TUM photos). The sweep on full-1's
+    # first 75 photos (bench_mapping.py --parts features): 1024 features registered 73/75,
+    # 2048 all 75 in 54 s, 4096 all 75 in 67 s with nothing gained.
     max_long_side: int = 1024
     max_num_features: int = 2048
     # SIFT's default peak threshold drops weak features in low-texture rooms; a lower one

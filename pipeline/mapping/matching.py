@@ -26,10 +26,10 @@ class MatchOptions:
     max_ratio: float = 0.8
     max_distance: float = 0.7  # radians between descriptors, as COLMAP's SIFT matcher
     min_num_inliers: int = 15
-    # Photos far apart in capture order must agree on more inliers: in a library the same
-    # kind of shelf repeats, and on the rendered scene half of the verified non-neighbour
-    # pairs with 15-35 inliers joined photos of opposite walls; from 50 on, 2 of 536 were
-    # left (measured on full-1's first 75 photos, docs/map_bundle.md). Neighbours in the
+    # Photos far apart in capture order must agree on more inliers: on the rendered scene
+    # half of the verified non-neighbour pairs with 15-35 inliers joined photos that see
+    # nothing in common (a fundamental matrix fitted to a few dozen chance matches); from
+    # 50 on, 5 of 232 were left (full-1's first 75 photos, docs/map_bundle.md "Wrong pairs"). Neighbours in the
     # walk (gap <= near_gap) overlap by construction and keep COLMAP's 15.
     min_num_inliers_far: int = 50
     near_gap: int = 3
