@@ -184,6 +184,8 @@ def send_routes(
             server.append(r.json()["elapsed_ms"])
         else:
             refused += 1
+            if refused == 1:  # say why once: a bench that measures nothing must show it
+                print(f"  route refused: {r.status_code} {r.text[:300]}", file=sys.stderr)
         i += 1
     return lat, server, refused
 
@@ -245,7 +247,17 @@ def main() -> int:
         store = LocalStore(home)
         if mapbundle.current(store, map_id) is None:
             if args.bundle is not None:
-                version = mapbundle.publish(store, map_id, args.bundle)
+                bundle = args.bundle
+                if not (bundle / "nav" / "navmesh.npz").is_file():
+                    # A bundle from build_map alone (the mapping benchmark keeps one): add
+                    # its navigation as a build job would, in a copy, before publishing.
+                    from pipeline.navigation.build import build_navigation
+
+                    bundle = home / "work" / "bundle-with-nav"
+                    shutil.rmtree(bundle, ignore_errors=True)
+                    shutil.copytree(args.bundle, bundle)
+                    build_navigation(bundle)
+                version = mapbundle.publish(store, map_id, bundle)
                 results["map"] = {"source": f"published bundle {args.bundle}", "version": version}
             else:
                 t0 = time.perf_counter()

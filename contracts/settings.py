@@ -45,6 +45,10 @@ class Settings(BaseSettings):
     # A job that runs longer than this is handed to another worker (acks are late).
     job_visibility_timeout_s: int = 4 * 3600
 
+    # A worker lowers its CPU priority by this much (os.nice): a map build uses every core
+    # for minutes, and on a machine it shares with the services the queries come first.
+    worker_nice: int = 10
+
     # Local scratch space for workers (photos being built) and services (fetched bundles).
     work_dir: Path | None = None
     # How often a service looks at CURRENT to pick up a newly published map version.
