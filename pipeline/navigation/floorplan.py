@@ -79,9 +79,11 @@ class FloorplanParams:
     cluster_gap_m: float = 0.5
     # Inside a dense cluster (median of at least `trim_dense` points within 0.2 m), points
     # with fewer than `trim_min` others within `trim_radius_m` are strays and do not shape
-    # its outline.
+    # its outline. On full-1's reconstruction, 0.35 / 0.25 / 0.2 / 0.15 m gave walkable IoU
+    # 0.907 / 0.915 / 0.912 / 0.919, precision 0.993 / 0.991 / 0.982 / 0.977 and routes at
+    # most 1.065 / 1.055 / 1.048 / 1.049 x optimal: 0.25 keeps the precision.
     trim_dense: int = 10
-    trim_radius_m: float = 0.35
+    trim_radius_m: float = 0.25
     trim_min: int = 3
     # Smaller clusters are noise.
     min_points: int = 10
