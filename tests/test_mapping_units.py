@@ -176,3 +176,16 @@ def test_publish_is_atomic_and_versions_increase(tmp_path):
     assert (old / "model" / "images.bin").read_bytes() == b"model-one"
     with pytest.raises(mapbundle.BundleError):
         mapbundle.load(tmp_path / "b1" / "model")
+
+
+def test_implausible_exif_focal_length_is_no_prior():
+    from pipeline.mapping.database import focal_prior
+    from pipeline.mapping.features import ExifCamera
+
+    # 28 mm equivalent on a 4:3 photo: COLMAP's reading, a real prior.
+    f, prior = focal_prior(ExifCamera(800, 600, focal_length_35mm=28))
+    assert prior and f == pytest.approx(28 * 1000 / np.hypot(36, 24))
+    # Garbage EXIF (65535 mm, 0, 1 mm) falls back to the guess, flagged as no prior.
+    for bad in (65535, 0, 1.0):
+        f, prior = focal_prior(ExifCamera(800, 600, focal_length_35mm=bad))
+        assert not prior and f == pytest.approx(1.2 * 800)

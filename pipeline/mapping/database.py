@@ -29,10 +29,18 @@ class CameraSpec:
     params: tuple[float, ...]
 
 
+# 35 mm equivalent focal lengths a phone or compact camera can have (mm): from an ultra-wide
+# lens to a long zoom. EXIF outside it (0, 65535, garbage) is no prior.
+PLAUSIBLE_FOCAL_35MM = (8.0, 400.0)
+
+
 def focal_prior(cam: ExifCamera) -> tuple[float, bool]:
-    """Focal length in pixels and whether it is a real prior (EXIF) or a guess."""
-    if cam.focal_length_35mm:
-        return cam.focal_length_35mm * math.hypot(cam.width, cam.height) / FILM_DIAGONAL_MM, True
+    """Focal length in pixels and whether it is a real prior (EXIF) or a guess. An EXIF
+    value outside PLAUSIBLE_FOCAL_35MM is ignored: as a prior it would hold the camera's
+    focal length near an impossible value."""
+    f35 = cam.focal_length_35mm
+    if f35 and PLAUSIBLE_FOCAL_35MM[0] <= f35 <= PLAUSIBLE_FOCAL_35MM[1]:
+        return f35 * math.hypot(cam.width, cam.height) / FILM_DIAGONAL_MM, True
     return DEFAULT_FOCAL_FACTOR * max(cam.width, cam.height), False
 
 
