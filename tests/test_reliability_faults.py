@@ -219,7 +219,10 @@ class VersionWatch(threading.Thread):
     def run(self) -> None:
         import json
 
-        while not self.stop.is_set():
+        while True:
+            # A read that starts after stop was set: a version published just before the
+            # job said it succeeded is seen even when stop follows within one period.
+            last = self.stop.is_set()
             try:
                 visible = set(mapbundle.versions(self.store, self.map_id))
                 cur = mapbundle.current(self.store, self.map_id)
@@ -241,6 +244,8 @@ class VersionWatch(threading.Thread):
                 self.reads += 1
             except StorageError:
                 pass
+            if last:
+                break
             self.stop.wait(0.2)
 
 
