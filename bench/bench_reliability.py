@@ -28,13 +28,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import os
 import platform
 import random
 import shutil
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -45,25 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
+from service_stack import free_port, local_stack, summary, upload, wait_job  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "reliability.json"
-
-
-def pct(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    v = sorted(values)
-    return round(v[min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))], 2)
-
-
-def summary(values: list[float]) -> dict:
-    return {
-        "n": len(values),
-        "p50": pct(values, 0.50),
-        "p95": pct(values, 0.95),
-        "p99": pct(values, 0.99),
-        "max": round(max(values), 2) if values else None,
-    }
 
 
 # --- localize ---------------------------------------------------------------------------
@@ -244,26 +225,6 @@ def route_load(base: str, map_id: str, bodies: list[bytes], rate: float, seconds
 # --- the stack --------------------------------------------------------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{url}: server exited with {proc.returncode}")
-        try:
-            if httpx.get(url, timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{url} did not answer within {timeout} s")
-
-
 def query_photos(scene: Path) -> list[tuple[str, bytes, bool]]:
     qs = json.loads((scene / "ground_truth" / "queries.json").read_text())
     return [(q["name"], (scene / "queries" / q["name"]).read_bytes(), bool(q["positive"]))
@@ -286,7 +247,7 @@ def main() -> int:
     generate(args.scene, seed=1, size="small")  # rendered once, reused
     home = args.keep or Path(tempfile.mkdtemp(prefix="bench-reliability-"))
     home.mkdir(parents=True, exist_ok=True)
-    rport, gport = free_port(), free_port()
+    rport = free_port()
     env = {
         **{k: v for k, v in os.environ.items() if not k.startswith("INDOORNAV_")},
         "RAY_AUTH_MODE": "disabled",
@@ -296,8 +257,6 @@ def main() -> int:
     }
     token = Settings().operator_token.get_secret_value()  # the embedded development one
     auth = {"Authorization": f"Bearer {token}"}
-    procs: list[subprocess.Popen] = []
-    logs = open(home / "bench-processes.log", "ab")  # noqa: SIM115
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "note": "2-core machine shared with other work during the run; "
@@ -307,61 +266,30 @@ def main() -> int:
     }  # fmt: skip
     map_id = "bench-reliability"
     try:
-        procs.append(subprocess.Popen(
-            ["redis-server", "--port", str(rport), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs))  # fmt: skip
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
-             "--pool", "solo", "-Q", "indoornav", "-n", "bench-rel@%h", "--without-gossip",
-             "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
-             "--port", str(gport), "--log-level", "warning"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
-        base = f"http://127.0.0.1:{gport}"
-        wait_http(base + "/healthz", procs[-1])
-        with httpx.Client(base_url=base, timeout=600, headers=auth) as client:
-            m = client.get(f"/v1/maps/{map_id}")
-            if m.status_code != 200 or not m.json()["current_version"]:
-                print("building the map through the queue ...", file=sys.stderr, flush=True)
-                photos = sorted((args.scene / "images").glob("*.jpg"))
-                files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
-                files.append(
-                    ("gcp", ("gcp.csv", (args.scene / "ground_truth" / "gcp.csv").read_bytes()))
-                )
-                job = client.post(f"/v1/maps/{map_id}/photosets", files=files,
-                                  data={"mode": "build"}).json()  # fmt: skip
-                while (j := client.get(job["job_url"]).json())["state"] not in (
-                    "succeeded",
-                    "failed",
-                ):
-                    time.sleep(2)
-                if j["state"] != "succeeded":
-                    raise RuntimeError(f"build failed: {j['error']}")
-            results["map"] = client.get(f"/v1/maps/{map_id}").json()["stats"]
+        with local_stack(home, env, rport, "bench-rel@%h") as base:
+            with httpx.Client(base_url=base, timeout=600, headers=auth) as client:
+                m = client.get(f"/v1/maps/{map_id}")
+                if m.status_code != 200 or not m.json()["current_version"]:
+                    print("building the map through the queue ...", file=sys.stderr, flush=True)
+                    j = wait_job(client, upload(client, args.scene, map_id), "build")
+                    if j["state"] != "succeeded":
+                        raise RuntimeError(f"build failed: {j['error']}")
+                results["map"] = client.get(f"/v1/maps/{map_id}").json()["stats"]
 
-        photos = query_photos(args.scene)
-        print("localize: warm-up ...", file=sys.stderr, flush=True)
-        localize_load(base, map_id, photos[:2], 1, 0.1)
-        print(f"localize: {args.clients} clients for {args.localize_s:.0f} s ...",
-              file=sys.stderr, flush=True)  # fmt: skip
-        results["localize"] = localize_load(base, map_id, photos, args.clients, args.localize_s)
+            photos = query_photos(args.scene)
+            print("localize: warm-up ...", file=sys.stderr, flush=True)
+            localize_load(base, map_id, photos[:2], 1, 0.1)
+            print(f"localize: {args.clients} clients for {args.localize_s:.0f} s ...",
+                  file=sys.stderr, flush=True)  # fmt: skip
+            results["localize"] = localize_load(base, map_id, photos, args.clients, args.localize_s)
 
-        print("route: warm-up (pairs that route) ...", file=sys.stderr, flush=True)
-        bodies, pairs = route_pairs(base, map_id)
-        print(f"route: {args.route_rate:.0f}/s for {args.route_s:.0f} s ...", file=sys.stderr,
-              flush=True)  # fmt: skip
-        results["route"] = {**route_load(base, map_id, bodies, args.route_rate, args.route_s),
-                            "pairs": pairs}  # fmt: skip
+            print("route: warm-up (pairs that route) ...", file=sys.stderr, flush=True)
+            bodies, pairs = route_pairs(base, map_id)
+            print(f"route: {args.route_rate:.0f}/s for {args.route_s:.0f} s ...", file=sys.stderr,
+                  flush=True)  # fmt: skip
+            results["route"] = {**route_load(base, map_id, bodies, args.route_rate, args.route_s),
+                                "pairs": pairs}  # fmt: skip
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        logs.close()
         if args.keep is None:
             shutil.rmtree(home, ignore_errors=True)
 

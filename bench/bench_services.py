@@ -24,12 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import shutil
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,73 +37,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
+from service_stack import free_port, local_stack, summary, upload, wait_job  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "services.json"
-
-
-def pct(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    v = sorted(values)
-    return round(v[min(len(v) - 1, max(0, math.ceil(q * len(v)) - 1))], 2)
-
-
-def summary(values: list[float]) -> dict:
-    return {
-        "n": len(values),
-        "p50": pct(values, 0.50),
-        "p95": pct(values, 0.95),
-        "p99": pct(values, 0.99),
-        "max": round(max(values), 2) if values else None,
-    }
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError(f"{url}: server exited with {proc.returncode}")
-        try:
-            if httpx.get(url, timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise RuntimeError(f"{url} did not answer within {timeout} s")
-
-
-def upload(client: httpx.Client, scene: Path, map_id: str) -> str:
-    photos = sorted((scene / "images").glob("*.jpg"))
-    files = [("photos", (p.name, p.read_bytes(), "image/jpeg")) for p in photos]
-    files.append(("gcp", ("gcp.csv", (scene / "ground_truth" / "gcp.csv").read_bytes())))
-    r = client.post(f"/v1/maps/{map_id}/photosets", files=files, data={"mode": "build"})
-    r.raise_for_status()
-    return r.json()["job_id"]
-
-
-def wait_job(
-    client: httpx.Client, job_id: str, label: str, timeout: float = 7200, stages=None
-) -> dict:
-    deadline = time.monotonic() + timeout
-    last = ""
-    while time.monotonic() < deadline:
-        job = client.get(f"/v1/jobs/{job_id}").json()
-        if stages is not None and job["stage"] not in stages:
-            stages.append(job["stage"])
-        line = f"{label}: {job['state']} {job['stage']} {job['progress'] * 100:.0f}%"
-        if line != last:
-            print(line, file=sys.stderr, flush=True)
-            last = line
-        if job["state"] in ("succeeded", "failed"):
-            return job
-        time.sleep(1.0)
-    raise RuntimeError(f"{label}: job {job_id} did not finish in {timeout} s")
 
 
 def bench_localize(client: httpx.Client, scene: Path, map_id: str, clients: int, total: int):
@@ -205,7 +138,7 @@ def main() -> int:
 
     home = args.keep or Path(tempfile.mkdtemp(prefix="bench-services-"))
     home.mkdir(parents=True, exist_ok=True)
-    rport, gport = free_port(), free_port()
+    rport = free_port()
     env = {
         **os.environ,
         "RAY_AUTH_MODE": "disabled",
@@ -214,112 +147,95 @@ def main() -> int:
         # 8 clients on one address: the per-client limit would measure itself.
         "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",
     }
-    procs: list[subprocess.Popen] = []
-    logs = open(home / "bench-processes.log", "ab")  # noqa: SIM115
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "note": "2-core machine shared with other work during the run"},
         "scene": str(args.scene),
     }  # fmt: skip
     try:
-        procs.append(subprocess.Popen(
-            ["redis-server", "--port", str(rport), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs))  # fmt: skip
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
-             "--pool", "solo", "-Q", "indoornav", "-n", "bench@%h", "--without-gossip",
-             "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
-             "--port", str(gport), "--log-level", "warning"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
-        base = f"http://127.0.0.1:{gport}"
-        wait_http(base + "/healthz", procs[-1])
-        from contracts.settings import Settings
+        with local_stack(home, env, rport, "bench@%h") as base:
+            from contracts.settings import Settings
 
-        # The operator may upload, read jobs and maps (the embedded development token).
-        token = Settings().operator_token.get_secret_value()
-        client = httpx.Client(
-            base_url=base, timeout=600, headers={"Authorization": f"Bearer {token}"}
-        )
-        map_id = "bench-full"
-        store = LocalStore(home)
-        if mapbundle.current(store, map_id) is None:
-            if args.bundle is not None:
-                bundle = args.bundle
-                if not (bundle / "nav" / "navmesh.npz").is_file():
-                    # A bundle from build_map alone (the mapping benchmark keeps one): add
-                    # its navigation as a build job would, in a copy, before publishing.
-                    from pipeline.navigation.build import build_navigation
+            # The operator may upload, read jobs and maps (the embedded development token).
+            token = Settings().operator_token.get_secret_value()
+            client = httpx.Client(
+                base_url=base, timeout=600, headers={"Authorization": f"Bearer {token}"}
+            )
+            map_id = "bench-full"
+            store = LocalStore(home)
+            if mapbundle.current(store, map_id) is None:
+                if args.bundle is not None:
+                    bundle = args.bundle
+                    if not (bundle / "nav" / "navmesh.npz").is_file():
+                        # A bundle from build_map alone (the mapping benchmark keeps one): add
+                        # its navigation as a build job would, in a copy, before publishing.
+                        from pipeline.navigation.build import build_navigation
 
-                    bundle = home / "work" / "bundle-with-nav"
-                    shutil.rmtree(bundle, ignore_errors=True)
-                    shutil.copytree(args.bundle, bundle)
-                    build_navigation(bundle)
-                version = mapbundle.publish(store, map_id, bundle)
-                results["map"] = {"source": f"published bundle {args.bundle}", "version": version}
+                        bundle = home / "work" / "bundle-with-nav"
+                        shutil.rmtree(bundle, ignore_errors=True)
+                        shutil.copytree(args.bundle, bundle)
+                        build_navigation(bundle)
+                    version = mapbundle.publish(store, map_id, bundle)
+                    results["map"] = {
+                        "source": f"published bundle {args.bundle}",
+                        "version": version,
+                    }
+                else:
+                    t0 = time.perf_counter()
+                    job = wait_job(client, upload(client, args.scene, map_id), "full build")
+                    if job["state"] != "succeeded":
+                        raise RuntimeError(f"full build failed: {job['error']}")
+                    results["map"] = {
+                        "source": "built through the queue",
+                        "version": job["result"]["version"],
+                        "upload_and_build_s": round(time.perf_counter() - t0, 1),
+                        "summary": job["result"]["summary"],
+                    }
             else:
-                t0 = time.perf_counter()
-                job = wait_job(client, upload(client, args.scene, map_id), "full build")
-                if job["state"] != "succeeded":
-                    raise RuntimeError(f"full build failed: {job['error']}")
-                results["map"] = {
-                    "source": "built through the queue",
-                    "version": job["result"]["version"],
-                    "upload_and_build_s": round(time.perf_counter() - t0, 1),
-                    "summary": job["result"]["summary"],
-                }
-        else:
-            results["map"] = {"source": f"reused from {home}"}
-        results["map"]["stats"] = client.get(f"/v1/maps/{map_id}").json()["stats"]
+                results["map"] = {"source": f"reused from {home}"}
+            results["map"]["stats"] = client.get(f"/v1/maps/{map_id}").json()["stats"]
 
-        print("localize ...", file=sys.stderr, flush=True)
-        results["localize"] = bench_localize(client, args.scene, map_id, args.clients, args.queries)
+            print("localize ...", file=sys.stderr, flush=True)
+            results["localize"] = bench_localize(
+                client, args.scene, map_id, args.clients, args.queries
+            )
 
-        cases = route_cases(args.scene)
-        print("route, idle ...", file=sys.stderr, flush=True)
-        send_routes(client, map_id, cases, lambda: False, 20)  # warm-up: mesh loaded
-        lat, server, refused = send_routes(client, map_id, cases, lambda: False, 300)
-        results["route_idle"] = {"round_trip_ms": summary(lat), "server_elapsed_ms": summary(server),
-                                 "refused": refused}  # fmt: skip
+            cases = route_cases(args.scene)
+            print("route, idle ...", file=sys.stderr, flush=True)
+            send_routes(client, map_id, cases, lambda: False, 20)  # warm-up: mesh loaded
+            lat, server, refused = send_routes(client, map_id, cases, lambda: False, 300)
+            results["route_idle"] = {"round_trip_ms": summary(lat), "server_elapsed_ms": summary(server),
+                                     "refused": refused}  # fmt: skip
 
-        print("route, during a build ...", file=sys.stderr, flush=True)
-        job_id = upload(client, args.load_scene, "bench-load")
-        while client.get(f"/v1/jobs/{job_id}").json()["stage"] in ("queued", "download"):
-            time.sleep(0.2)  # start measuring once the build computes
-        state: dict = {"done": False}
-        stages: list[str] = []
+            print("route, during a build ...", file=sys.stderr, flush=True)
+            job_id = upload(client, args.load_scene, "bench-load")
+            while client.get(f"/v1/jobs/{job_id}").json()["stage"] in ("queued", "download"):
+                time.sleep(0.2)  # start measuring once the build computes
+            state: dict = {"done": False}
+            stages: list[str] = []
 
-        def watch() -> None:
-            state["job"] = wait_job(client, job_id, "load build", stages=stages)
-            state["done"] = True
+            def watch() -> None:
+                state["job"] = wait_job(client, job_id, "load build", stages=stages)
+                state["done"] = True
 
-        w = threading.Thread(target=watch)
-        w.start()
-        t0 = time.perf_counter()
-        # Paced (20 a second), so the samples spread over every stage of the build.
-        lat, server, refused = send_routes(
-            client, map_id, cases, lambda: state["done"], 6000, interval_s=0.05
-        )
-        busy_s = time.perf_counter() - t0
-        w.join()
-        results["route_during_build"] = {
-            "round_trip_ms": summary(lat),
-            "server_elapsed_ms": summary(server),
-            "refused": refused,
-            "measured_for_s": round(busy_s, 1),
-            "build_job_state": state["job"]["state"],
-            "build_stages_seen": stages,
-        }  # fmt: skip
+            w = threading.Thread(target=watch)
+            w.start()
+            t0 = time.perf_counter()
+            # Paced (20 a second), so the samples spread over every stage of the build.
+            lat, server, refused = send_routes(
+                client, map_id, cases, lambda: state["done"], 6000, interval_s=0.05
+            )
+            busy_s = time.perf_counter() - t0
+            w.join()
+            results["route_during_build"] = {
+                "round_trip_ms": summary(lat),
+                "server_elapsed_ms": summary(server),
+                "refused": refused,
+                "measured_for_s": round(busy_s, 1),
+                "build_job_state": state["job"]["state"],
+                "build_stages_seen": stages,
+            }  # fmt: skip
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        logs.close()
         if args.keep is None:
             shutil.rmtree(home, ignore_errors=True)
 
