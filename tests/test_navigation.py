@@ -114,6 +114,28 @@ def test_floorplan_matches_true_plan(nav_truth, nav_cloud):
     assert obj.count("\nf ") > 4 * len(fp.obstacles)
 
 
+def test_sparse_table_top_is_an_obstacle():
+    """A table seen as 6 scattered top points (0.6-0.8 m apart, farther than the cluster gap
+    and the outlier radius) blocks the area they span; flagged imprecise, they do not."""
+    rng = np.random.default_rng(3)
+    walls = []
+    for x0, z0, x1, z1 in [(0, 0, 8, 0), (0, 6, 8, 6), (0, 0, 0, 6), (8, 0, 8, 6)]:
+        t = rng.random(400)
+        walls.append(np.column_stack([x0 + (x1 - x0) * t, 0.2 + 2.0 * rng.random(400),
+                                      z0 + (z1 - z0) * t]))  # fmt: skip
+    top = np.array([[3.05, 0.74, 2.55], [3.7, 0.73, 2.6], [4.4, 0.74, 2.5], [3.1, 0.75, 3.25],
+                    [4.0, 0.74, 3.4], [4.45, 0.73, 3.2]])  # fmt: skip
+    points = np.vstack(walls + [top])
+    cams = np.array([[x, 1.6, z] for x in (1.0, 2.0, 6.0, 7.0) for z in (1.0, 3.0, 5.0)])
+    table = shapely.convex_hull(shapely.multipoints(top[:, [0, 2]]))
+    fp = build_floorplan(points, cams, precise=np.ones(len(points), bool))
+    assert fp.stats["surfaces"] >= 1
+    assert fp.walkable.intersection(table).area < 0.02 * table.area, fp.stats
+    assert fp.walkable.intersection(box(1.0, 1.0, 2.5, 5.0)).area > 0.99 * 6.0
+    loose = build_floorplan(points, cams, precise=np.zeros(len(points), bool))
+    assert loose.walkable.intersection(table).area > 0.9 * table.area
+
+
 def test_floorplan_rejects_bad_clouds(nav_truth):
     with pytest.raises(FloorplanError, match="too few"):
         build_floorplan(np.zeros((10, 3)), nav_truth["centers"])

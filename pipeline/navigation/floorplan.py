@@ -87,6 +87,20 @@ class FloorplanParams:
     trim_min: int = 3
     # Smaller clusters are noise.
     min_points: int = 10
+    # Horizontal surfaces (table tops, desks, seats) are seen at grazing angles and sampled
+    # by a few points, often farther apart than the cluster gap (full-1's table_3: 5 points
+    # on 1.4 m^2, 0.5-0.7 m apart; without this a route crossed its corner). Precise points
+    # (build_floorplan's `precise`; imprecise ones closed the 0.9 m between two tables)
+    # between these heights (m), in layers 2 x `surface_dy_m` thick, within `surface_gap_m` of each
+    # other in plan, form a surface; with at least `surface_min_points` points and at most
+    # `surface_max_extent_m` across (furniture, not the boards of two shelves), its convex
+    # hull is an obstacle. 0 points: off.
+    surface_min_m: float = 0.3
+    surface_max_m: float = 1.3
+    surface_dy_m: float = 0.03
+    surface_gap_m: float = 0.75
+    surface_min_points: int = 5
+    surface_max_extent_m: float = 2.5
     # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull). A photo
     # map samples furniture sparsely (table corners, a chair's back), and tight hulls of
     # such clusters leave C shapes that routes cut through: on the small scene's
@@ -266,6 +280,64 @@ def _extrude_thin(obstacles: list, room: Polygon, p: FloorplanParams) -> int:
     return n
 
 
+def _horizontal_surfaces(xz: np.ndarray, y: np.ndarray, p: FloorplanParams) -> list:
+    """[(convex hull, height, points)] of the horizontal surfaces among these points.
+
+    Heights are cut into layers 2 x `surface_dy_m` thick (twice, offset by half a layer,
+    so that a surface on a layer boundary is whole in one of them); within a layer, points
+    within `surface_gap_m` in plan are one group. Layers, not a 3-D distance: a chair
+    back or a shelf face has points at every height and would chain all layers together."""
+    sel = (y >= p.surface_min_m) & (y <= p.surface_max_m)
+    pts, hs = xz[sel], y[sel]
+    out = []
+    if len(pts) < p.surface_min_points:
+        return out
+    layer = 2 * p.surface_dy_m
+    for offset in (0.0, p.surface_dy_m):
+        key = np.floor((hs - offset) / layer).astype(int)
+        for k in np.unique(key):
+            idx = np.flatnonzero(key == k)
+            if len(idx) < p.surface_min_points:
+                continue
+            pairs = cKDTree(pts[idx]).query_pairs(p.surface_gap_m, output_type="ndarray")
+            n = len(idx)
+            graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+            n_comp, label = connected_components(graph, directed=False)
+            for c in np.flatnonzero(np.bincount(label, minlength=n_comp) >= p.surface_min_points):
+                members = pts[idx[label == c]]
+                hull = shapely.convex_hull(shapely.multipoints(members))
+                if not isinstance(hull, Polygon) or hull.area < 0.05:
+                    continue
+                rect = np.asarray(hull.minimum_rotated_rectangle.exterior.coords)
+                if np.linalg.norm(np.diff(rect, axis=0), axis=1).max() > p.surface_max_extent_m:
+                    continue
+                h = float(np.median(hs[idx[label == c]]))
+                out.append((hull.buffer(p.grid_m / 2, quad_segs=2), h, len(members)))
+    return out
+
+
+def _add_surfaces(obstacles: list, pts: np.ndarray, floor_y: float, room: Polygon, p) -> int:
+    """Horizontal surfaces (FloorplanParams.surface_min_m) join the obstacle they overlap
+    most, or stand as obstacles of their own. Returns how many were found."""
+    xz, y = pts[:, [0, 2]], pts[:, 1] - floor_y
+    inside = shapely.contains_xy(room, xz[:, 0], xz[:, 1])
+    inside &= shapely.distance(room.exterior, shapely.points(xz)) > p.wall_band_m
+    surfaces = _horizontal_surfaces(xz[inside], y[inside], p)
+    for poly, h, n_pts in surfaces:
+        poly = _largest(_as_polygon(poly.intersection(room)))
+        if poly.is_empty:
+            continue
+        hit = [k for k, o in enumerate(obstacles) if o.polygon.intersects(poly)]
+        if hit:
+            k = max(hit, key=lambda k: obstacles[k].polygon.intersection(poly).area)
+            o = obstacles[k]
+            merged = _largest(_as_polygon(o.polygon.union(poly)))
+            obstacles[k] = Obstacle(merged, max(o.height_m, h), o.n_points, o.view_dir)
+        else:
+            obstacles.append(Obstacle(poly, h, n_pts, None))
+    return len(surfaces)
+
+
 def _edge_ratio(pts: np.ndarray, max_edge_m: float) -> float | None:
     """The shapely/GEOS concave-hull ratio that keeps hull edges up to `max_edge_m`: GEOS
     takes the limit as a share of the Delaunay triangulation's edge-length range. None when
@@ -361,6 +433,7 @@ def build_floorplan(
     camera_centers: np.ndarray,
     params: FloorplanParams | None = None,
     view_dirs: np.ndarray | None = None,
+    precise: np.ndarray | None = None,
 ) -> Floorplan:
     """Floor plan from world-frame points (N, 3) and camera centres (M, 3); `view_dirs`
     (N, 2), each point's mean viewing direction in plan, lets a face seen from one side
@@ -382,6 +455,12 @@ def build_floorplan(
         vdir = vdir[finite]
     points = points[finite]
     stats: dict = {"points_in": int(len(points))}
+    prec = np.ones(len(points), bool)
+    if precise is not None:
+        prec = np.asarray(precise, dtype=bool).reshape(-1)
+        if len(prec) != len(finite):
+            raise FloorplanError(f"{len(prec)} precision flags for {len(finite)} points")
+        prec = prec[finite]
 
     # A photo registered with a wrong pose (a structure-less fallback can place one
     # kilometres away) is no photographer: cameras outside the bulk of the cloud go.
@@ -398,6 +477,9 @@ def build_floorplan(
     stats["far_removed"] = int((far & keep).sum())
     keep &= ~far
     stats["outliers_removed"] = int((~keep).sum())
+    # Horizontal surfaces are sought among every precise point the far test keeps: a table
+    # top's points are often too far apart for the outlier test.
+    surf_pts = points[~far & prec]
     points = points[keep]
     vdir = vdir[keep] if vdir is not None else None
     # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
@@ -508,6 +590,8 @@ def build_floorplan(
     stats["clusters"] = len(obstacles)
     if p.thin_depth_m > 0:
         stats["thin_extruded"] = _extrude_thin(obstacles, room, p)
+    if p.surface_min_points > 0:  # after: a surface joined to a face makes it look deep
+        stats["surfaces"] = _add_surfaces(obstacles, surf_pts, floor_y, room, p)
 
     blocked = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
     walkable = _as_polygon(room.difference(blocked))
