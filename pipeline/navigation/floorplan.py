@@ -322,6 +322,12 @@ def _add_surfaces(obstacles: list, pts: np.ndarray, floor_y: float, room: Polygo
     xz, y = pts[:, [0, 2]], pts[:, 1] - floor_y
     inside = shapely.contains_xy(room, xz[:, 0], xz[:, 1])
     inside &= shapely.distance(room.exterior, shapely.points(xz)) > p.wall_band_m
+    # Only sparse evidence: where points are dense the clusters already outline the thing,
+    # and layers cut through a dense cloud join neighbouring objects.
+    if inside.sum() > p.surface_min_points:
+        tree = cKDTree(pts[inside])
+        lonely = _kth_neighbor_distance(tree, pts[inside], p.trim_min) > p.trim_radius_m
+        inside[np.flatnonzero(inside)[~lonely]] = False
     surfaces = _horizontal_surfaces(xz[inside], y[inside], p)
     for poly, h, n_pts in surfaces:
         poly = _largest(_as_polygon(poly.intersection(room)))
