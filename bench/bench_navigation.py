@@ -194,9 +194,7 @@ def main() -> int:
         ap.error("give --bundle or --model: a reconstructed, geo-referenced model of the scene")
     rec = pycolmap.Reconstruction(str(model))
     params = NavigationParams()
-    points, centers, view_dirs, precise = cloud_from_reconstruction(
-        rec, params, with_view_dirs=True
-    )
+    points, centers, view_dirs = cloud_from_reconstruction(rec, params, with_view_dirs=True)
     views = views_from_reconstruction(rec)
     print(
         f"model {model}: {len(rec.images)} photos, {len(rec.points3D)} points, {len(points)} used"
@@ -207,8 +205,7 @@ def main() -> int:
     bundle = ROOT / "data" / "navbench" / scene.name  # git-ignored: artefacts are MBs
     pois = scene_pois(boxes, true_walk, centers[0, [0, 2]])
     report = build_navigation(bundle, points=points, camera_centers=centers, views=views,
-                              view_dirs=view_dirs, precise=precise, pois=pois,
-                              params=params)  # fmt: skip
+                              view_dirs=view_dirs, pois=pois, params=params)  # fmt: skip
     nav = Navigation.load(bundle)
     q = plan_quality(boundary, true_walk, nav.boundary, nav.walkable)
 
@@ -291,7 +288,6 @@ def main() -> int:
             "photos": len(rec.images),
             "points_model": len(rec.points3D),
             "points_used": len(points),
-            "points_precise": int(precise.sum()),
         },
         "floorplan": {k: rnd(v) for k, v in q.items()},
         "build_report": report,

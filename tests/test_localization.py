@@ -123,6 +123,25 @@ def test_pose_without_exif_estimates_another_phones_focal_length():
     assert np.linalg.norm(res.pose.center - truth.center) < 0.05
 
 
+def test_flat_wall_without_exif_keeps_the_map_camera():
+    """Facing a flat wall, focal length and distance trade off: a free focal length fits
+    about as well anywhere along that valley, so the map's camera (the same phone) stands
+    unless the estimate explains the points clearly better."""
+    rng = np.random.default_rng(4)
+    pose = look_pose([2.0, 1.5, 1.0], heading=30.0, pitch=0.0)
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 628.0, 800, 600)
+    pts_cam = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300),
+                               np.full(300, 4.0) + rng.normal(0, 0.01, 300)])  # fmt: skip
+    xyz = (pts_cam - pose.t) @ pose.R
+    uv = np.array([cam.img_from_cam(p) for p in pts_cam])[:, :2] + rng.normal(0, 0.5, (300, 2))
+    map_cams = [{"model": "SIMPLE_RADIAL", "width": 800, "height": 600,
+                 "params": [628.0, 400.0, 300.0, 0.0]}]  # fmt: skip
+    hyps = camera_hypotheses(FocalPrior(None, "none"), 800, 600, map_cams)
+    res, why = best_pose(uv, xyz, hyps, PoseOptions(), 1.0, 800, 600)
+    assert why is None and res.focal_source == "map"
+    assert np.linalg.norm(res.pose.center - pose.center) < 0.05
+
+
 def test_exif_prior_of_another_phone_is_refined():
     uv, xyz, truth = _scene_points(450.0)
     map_cams = [{"model": "SIMPLE_RADIAL", "width": 800, "height": 600,

@@ -18,6 +18,13 @@ SAME_CAMERA_TOLERANCE = 0.05
 # Inliers a focal-length estimate must rest on before it is trusted over the map's camera.
 MIN_INLIERS_FOCAL = 100
 EXIF_REFINE_RANGE = 0.25
+# Without EXIF, the estimated focal length is taken over the map camera's only when it cuts
+# the truncated reprojection cost to this share. A free focal length always fits a little
+# better, and facing a flat wall it trades focal length for distance: on the virtual
+# gallery, rgb_00481 (the map's phone) once got a focal length that put it 1.07 m too far
+# with as many inliers. Its cost there is 0.98 of the map camera's; queries from other
+# phones (880 and 1260 px against the map's 1371) reach 0.36-0.55.
+FOCAL_COST_GAIN = 0.9
 
 
 @dataclass(frozen=True)
@@ -50,6 +57,7 @@ class PoseResult:
     focal_px: float
     focal_source: str
     inlier_mask: np.ndarray = field(repr=False)
+    camera: pycolmap.Camera | None = field(default=None, repr=False)
 
     @property
     def inlier_ratio(self) -> float:
@@ -136,7 +144,20 @@ def estimate_pose(
         focal_px=float(camera.mean_focal_length()),
         focal_source=hyp.source,
         inlier_mask=np.asarray(ret["inlier_mask"], dtype=bool),
+        camera=camera,
     )
+
+
+def truncated_cost(r: PoseResult, points2D: np.ndarray, points3D: np.ndarray, max_px: float):
+    """Sum over all correspondences of the squared reprojection error, each capped at
+    `max_px` (MSAC's score): comparable between cameras, unlike inlier counts."""
+    cam = r.pose.R @ np.asarray(points3D, dtype=float).T + r.pose.t[:, None]
+    front = cam[2] > 1e-6
+    err = np.full(len(points2D), max_px)
+    if front.any():
+        uv = np.asarray(r.camera.img_from_cam(np.ascontiguousarray(cam[:, front].T)))
+        err[front] = np.minimum(np.linalg.norm(uv - points2D[front], axis=1), max_px)
+    return float((err**2).sum())
 
 
 def best_pose(
@@ -151,7 +172,8 @@ def best_pose(
     """The best hypothesis' pose, or None with the reason none was plausible.
 
     Without EXIF the estimated focal length is preferred once it rests on enough inliers
-    (`MIN_INLIERS_FOCAL`): a free focal length always fits at least as many points, so
+    (`MIN_INLIERS_FOCAL`) and explains them clearly better than the map's camera
+    (`FOCAL_COST_GAIN`): a free focal length always fits at least as many points, so
     only a count comparison would always pick it, while a phone other than the mapping
     one is exactly the case where the map's focal length is wrong."""
     fixed: PoseResult | None = None
@@ -177,7 +199,14 @@ def best_pose(
         and estimated.inliers >= MIN_INLIERS_FOCAL
         and (fixed is None or estimated.inliers >= 0.95 * fixed.inliers)
     ):
-        return estimated, None
+        if fixed is None or estimated.focal_source != "estimated":
+            return estimated, None
+        max_px = opts.ransac_max_error_px * max(scale, 1.0)
+        gain = truncated_cost(estimated, points2D, points3D, max_px) / max(
+            truncated_cost(fixed, points2D, points3D, max_px), 1e-9
+        )
+        if gain <= FOCAL_COST_GAIN:
+            return estimated, None
     if fixed is not None:
         return fixed, None
     if estimated is not None:

@@ -54,15 +54,6 @@ class NavigationParams:
     min_track_length: int = 3
     max_reprojection_error_px: float = 4.0
     min_triangulation_deg: float = 0.0
-    # A point is precise within `precise_error_px` and from rays `precise_angle_deg` apart.
-    # On full-1's reconstruction 1.7% of the points above lie more than 5 cm off every
-    # true surface, 0.5% of the precise ones (87% of the cloud). Horizontal surfaces are
-    # found from precise points (FloorplanParams.surface_min_m). Drawing everything from
-    # precise points only gave full-1 walkable IoU 0.959 and a worst route of 1.022 x
-    # optimal (0.915 and 1.055 now), but lost a pillar seen from one side on the small
-    # scene's map.
-    precise_error_px: float = 1.0
-    precise_angle_deg: float = 5.0
 
 
 def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = False):
@@ -73,15 +64,11 @@ def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = F
     Only points seen by `min_track_length` photos, within `max_reprojection_error_px`,
     and (when `min_triangulation_deg` > 0) triangulated from rays at least that far apart.
     The angle test is off by default: on the small scene's reconstruction 3 degrees
-    removed real chair points and let a route through a chair.
-
-    With `with_view_dirs`, also each point's mean viewing direction in plan (N, 2; unit
-    vectors from its cameras towards it) and whether it is precise (N,; see
-    NavigationParams.precise_error_px): (points, centres, view_dirs, precise)."""
+    removed real chair points and let a route through a chair, while the strays it was
+    meant for came from well-spread photos (they are trimmed in the floor plan)."""
     centers = {iid: im.projection_center() for iid, im in rec.images.items() if im.has_pose}
     cos_max = np.cos(np.radians(p.min_triangulation_deg))
-    cos_precise = np.cos(np.radians(p.precise_angle_deg))
-    pts, dirs, precise = [], [], []
+    pts, dirs = [], []
     for pt in rec.points3D.values():
         if pt.track.length() < p.min_track_length or pt.error > p.max_reprojection_error_px:
             continue
@@ -90,17 +77,15 @@ def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = F
             continue
         u = pt.xyz - C
         u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
-        widest = float((u @ u.T).min())
-        if widest > cos_max:
+        if float((u @ u.T).min()) > cos_max:
             continue
-        precise.append(pt.error <= p.precise_error_px and widest <= cos_precise)
         pts.append(pt.xyz)
         d = u[:, [0, 2]].mean(axis=0)
         dirs.append(d / (np.linalg.norm(d) + 1e-12))
     points = np.array(pts).reshape(-1, 3)
     cams = np.array(list(centers.values())).reshape(-1, 3)
     if with_view_dirs:
-        return points, cams, np.array(dirs).reshape(-1, 2), np.array(precise, dtype=bool)
+        return points, cams, np.array(dirs).reshape(-1, 2)
     return points, cams
 
 
@@ -111,7 +96,6 @@ def build_navigation(
     camera_centers: np.ndarray | None = None,
     views: Views | None = None,
     view_dirs: np.ndarray | None = None,
-    precise: np.ndarray | None = None,
     pois: list[dict] | None = None,
     params: NavigationParams | None = None,
     force: bool = True,
@@ -148,7 +132,7 @@ def build_navigation(
         if not model.is_dir():
             raise FloorplanError(f"{src} has no model/ and no cloud was given")
         rec = pycolmap.Reconstruction(str(model))
-        points, cams, view_dirs, precise = cloud_from_reconstruction(rec, p, with_view_dirs=True)
+        points, cams, view_dirs = cloud_from_reconstruction(rec, p, with_view_dirs=True)
         if camera_centers is None:
             camera_centers = cams
         if views is None:
@@ -158,7 +142,7 @@ def build_navigation(
         raise FloorplanError("camera positions are needed with a given cloud")
 
     t = time.perf_counter()
-    fp = build_floorplan(points, camera_centers, p.floorplan, view_dirs=view_dirs, precise=precise)
+    fp = build_floorplan(points, camera_centers, p.floorplan, view_dirs=view_dirs)
     timings["floorplan"] = time.perf_counter() - t
     write_geojson(fp, root / FLOORPLAN)
     (root / OBSTACLES_OBJ).write_text(
