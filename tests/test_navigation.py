@@ -19,7 +19,12 @@ from shapely.geometry import box
 
 from pipeline.geometry import Pose, look_pose
 from pipeline.navigation.build import build_navigation
-from pipeline.navigation.floorplan import FloorplanError, build_floorplan, obstacles_obj
+from pipeline.navigation.floorplan import (
+    FloorplanError,
+    FloorplanParams,
+    build_floorplan,
+    obstacles_obj,
+)
 from pipeline.navigation.instructions import make_instructions, signed_turn_deg, turning_points
 from pipeline.navigation.meshfile import (
     NavMesh,
@@ -116,7 +121,8 @@ def test_floorplan_matches_true_plan(nav_truth, nav_cloud):
 
 def test_sparse_table_top_is_an_obstacle():
     """A table seen as 6 scattered top points (0.6-0.8 m apart, farther than the cluster gap
-    and the outlier radius) blocks the area they span; flagged imprecise, they do not."""
+    and the outlier radius) blocks the area they span; without the surface rule it is
+    walkable."""
     rng = np.random.default_rng(3)
     walls = []
     for x0, z0, x1, z1 in [(0, 0, 8, 0), (0, 6, 8, 6), (0, 0, 0, 6), (8, 0, 8, 6)]:
@@ -128,12 +134,16 @@ def test_sparse_table_top_is_an_obstacle():
     points = np.vstack(walls + [top])
     cams = np.array([[x, 1.6, z] for x in (1.0, 2.0, 6.0, 7.0) for z in (1.0, 3.0, 5.0)])
     table = shapely.convex_hull(shapely.multipoints(top[:, [0, 2]]))
-    fp = build_floorplan(points, cams, precise=np.ones(len(points), bool))
+    fp = build_floorplan(points, cams)
     assert fp.stats["surfaces"] >= 1
     assert fp.walkable.intersection(table).area < 0.02 * table.area, fp.stats
     assert fp.walkable.intersection(box(1.0, 1.0, 2.5, 5.0)).area > 0.99 * 6.0
-    loose = build_floorplan(points, cams, precise=np.zeros(len(points), bool))
-    assert loose.walkable.intersection(table).area > 0.9 * table.area
+    off = build_floorplan(points, cams, FloorplanParams(surface_min_points=0))
+    assert off.walkable.intersection(table).area > 0.9 * table.area
+    # A face (points at every height, as on a chair back) is no surface.
+    face = np.array([[5.5, h, z] for h in np.arange(0.3, 1.2, 0.05) for z in (2.0, 2.6, 3.2)])
+    fp = build_floorplan(np.vstack(walls + [face]), cams)
+    assert fp.stats["surfaces"] == 0
 
 
 def test_floorplan_rejects_bad_clouds(nav_truth):

@@ -7,7 +7,9 @@ Steps, each with its parameter in `FloorplanParams`:
 3. Infer the room outline from the wall points and the cameras (concave hull).
 4. Cluster the remaining points in plan with a gap of about 0.5 m (scipy k-d tree on a
    plan grid, connected components) and keep clusters of at least `min_points` points.
-5. Outline each cluster with shapely's concave hull.
+5. Outline each cluster with shapely's concave hull; furniture (a low cluster) with its
+   convex hull, or its rectangle when two sides of a box are seen. A table top sampled by
+   a few points at one height (a horizontal surface) is an obstacle too.
 6. Walkable area = room minus obstacles; the whole thing is written as GeoJSON (plan
    coordinates `[x, z]`) and extruded into an OBJ mesh.
 
@@ -87,11 +89,21 @@ class FloorplanParams:
     trim_min: int = 3
     # Smaller clusters are noise.
     min_points: int = 10
+    # A cluster no higher than this (95th percentile, m) is furniture (a table with its
+    # chairs, a desk, a cabinet): its outline is its convex hull. A photo map samples such
+    # things at their edges, legs and chair backs, and the concave outline of those left
+    # most of full-1's table_2 walkable. 0: off.
+    low_hull_m: float = 1.3
+    # ... or, when two adjacent sides of its minimum rotated rectangle are each lined with
+    # points (within 6 cm) along this share of their length, a box seen from two sides
+    # (a desk whose other sides are plain): the rectangle. The small scene's desk: sides
+    # 1.0 / 1.0 / 0.12 / 0.43, its convex hull left a corner a route crossed; full-1's
+    # table groups: at most 0.41. 0: off.
+    box_side_cover: float = 0.6
     # Horizontal surfaces (table tops, desks, seats) are seen at grazing angles and sampled
     # by a few points, often farther apart than the cluster gap (full-1's table_3: 5 points
-    # on 1.4 m^2, 0.5-0.7 m apart; without this a route crossed its corner). Precise points
-    # (build_floorplan's `precise`; imprecise ones closed the 0.9 m between two tables)
-    # between these heights (m), in layers 2 x `surface_dy_m` thick, within `surface_gap_m` of each
+    # on 1.4 m^2, 0.5-0.7 m apart; without this a route crossed its corner). Points between
+    # these heights (m), in layers 2 x `surface_dy_m` thick, within `surface_gap_m` of each
     # other in plan, form a surface; with at least `surface_min_points` points and at most
     # `surface_max_extent_m` across (furniture, not the boards of two shelves), its convex
     # hull is an obstacle. 0 points: off.
@@ -101,6 +113,10 @@ class FloorplanParams:
     surface_gap_m: float = 0.75
     surface_min_points: int = 5
     surface_max_extent_m: float = 2.5
+    # A point with at least 2 others within `surface_plumb_m` in plan but more than
+    # `surface_plumb_dy_m` above or below it is on something upright, not a surface.
+    surface_plumb_m: float = 0.1
+    surface_plumb_dy_m: float = 0.1
     # shapely concave hull ratio for each obstacle (0 = tightest, 1 = convex hull). A photo
     # map samples furniture sparsely (table corners, a chair's back), and tight hulls of
     # such clusters leave C shapes that routes cut through: on the small scene's
@@ -117,6 +133,9 @@ class FloorplanParams:
     # (the small scene's walk saw one face of a 0.5 m pillar; 0: off).
     thin_m: float = 0.15
     thin_depth_m: float = 0.4
+    # ... and at least this long (m): the small scene's pillar face is a 0.27 m strip of
+    # points within 1 px (NavigationParams; 0.37 m with those up to 4 px).
+    thin_long_m: float = 0.2
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
@@ -265,7 +284,7 @@ def _extrude_thin(obstacles: list, room: Polygon, p: FloorplanParams) -> int:
         c = np.asarray(rect.exterior.coords)[:4]
         e1, e2 = c[1] - c[0], c[2] - c[1]
         long_, short = (e1, e2) if np.linalg.norm(e1) >= np.linalg.norm(e2) else (e2, e1)
-        if np.linalg.norm(short) > p.thin_m or np.linalg.norm(long_) < 2 * p.thin_m:
+        if np.linalg.norm(short) > p.thin_m or np.linalg.norm(long_) < p.thin_long_m:
             continue
         normal = np.array([-long_[1], long_[0]]) / np.linalg.norm(long_)
         facing = float(np.dot(o.view_dir, normal))
@@ -320,14 +339,23 @@ def _add_surfaces(obstacles: list, pts: np.ndarray, floor_y: float, room: Polygo
     """Horizontal surfaces (FloorplanParams.surface_min_m) join the obstacle they overlap
     most, or stand as obstacles of their own. Returns how many were found."""
     xz, y = pts[:, [0, 2]], pts[:, 1] - floor_y
-    inside = shapely.contains_xy(room, xz[:, 0], xz[:, 1])
+    inside = shapely.contains_xy(room, xz[:, 0], xz[:, 1]) & (y > p.floor_height_m)
     inside &= shapely.distance(room.exterior, shapely.points(xz)) > p.wall_band_m
-    # Only sparse evidence: where points are dense the clusters already outline the thing,
-    # and layers cut through a dense cloud join neighbouring objects.
-    if inside.sum() > p.surface_min_points:
-        tree = cKDTree(pts[inside])
-        lonely = _kth_neighbor_distance(tree, pts[inside], p.trim_min) > p.trim_radius_m
-        inside[np.flatnonzero(inside)[~lonely]] = False
+    # Only points with nothing straight above or below them: a chair back, a shelf face
+    # or a pillar has points at every height, and layers cut through it would join
+    # neighbouring things (on a dense cloud sampled from full-1's true geometry, walkable
+    # IoU fell from 0.959 to 0.934 without this test).
+    if p.surface_plumb_m > 0 and inside.any():
+        idx = np.flatnonzero(inside)
+        band = idx[(y[idx] >= p.surface_min_m) & (y[idx] <= p.surface_max_m)]
+        # Neighbours within the radius in plan, less those also within the height step
+        # (an ellipsoid: height scaled to the radius): the rest lie above or below.
+        r = p.surface_plumb_m
+        flat = cKDTree(xz[idx]).query_ball_point(xz[band], r, return_length=True)
+        q = np.column_stack([xz, y * (r / p.surface_plumb_dy_m)])
+        level = cKDTree(q[idx]).query_ball_point(q[band], r, return_length=True)
+        inside[band[(flat - level) >= 2]] = False
+        inside[idx[(y[idx] < p.surface_min_m) | (y[idx] > p.surface_max_m)]] = False
     surfaces = _horizontal_surfaces(xz[inside], y[inside], p)
     for poly, h, n_pts in surfaces:
         poly = _largest(_as_polygon(poly.intersection(room)))
@@ -342,6 +370,26 @@ def _add_surfaces(obstacles: list, pts: np.ndarray, floor_y: float, room: Polygo
         else:
             obstacles.append(Obstacle(poly, h, n_pts, None))
     return len(surfaces)
+
+
+def _is_box(hull, members: np.ndarray, p: FloorplanParams) -> bool:
+    """Two adjacent sides of the hull's minimum rotated rectangle lined with points
+    (FloorplanParams.box_side_cover)."""
+    rect = hull.minimum_rotated_rectangle
+    if not isinstance(rect, Polygon) or rect.is_empty:
+        return False
+    corners = np.asarray(rect.exterior.coords)
+    tree = cKDTree(members)
+    cover = []
+    for a, b in zip(corners[:-1], corners[1:], strict=True):
+        length = float(np.linalg.norm(b - a))
+        if length < 1e-6:
+            return False
+        samples = a + np.outer(np.arange(0.025, length, 0.05) / length, b - a)
+        cover.append(float((tree.query(samples)[0] <= 0.06).mean()))
+    return any(
+        min(cover[k], cover[(k + 1) % len(cover)]) >= p.box_side_cover for k in range(len(cover))
+    )
 
 
 def _edge_ratio(pts: np.ndarray, max_edge_m: float) -> float | None:
@@ -439,7 +487,6 @@ def build_floorplan(
     camera_centers: np.ndarray,
     params: FloorplanParams | None = None,
     view_dirs: np.ndarray | None = None,
-    precise: np.ndarray | None = None,
 ) -> Floorplan:
     """Floor plan from world-frame points (N, 3) and camera centres (M, 3); `view_dirs`
     (N, 2), each point's mean viewing direction in plan, lets a face seen from one side
@@ -461,12 +508,6 @@ def build_floorplan(
         vdir = vdir[finite]
     points = points[finite]
     stats: dict = {"points_in": int(len(points))}
-    prec = np.ones(len(points), bool)
-    if precise is not None:
-        prec = np.asarray(precise, dtype=bool).reshape(-1)
-        if len(prec) != len(finite):
-            raise FloorplanError(f"{len(prec)} precision flags for {len(finite)} points")
-        prec = prec[finite]
 
     # A photo registered with a wrong pose (a structure-less fallback can place one
     # kilometres away) is no photographer: cameras outside the bulk of the cloud go.
@@ -483,9 +524,9 @@ def build_floorplan(
     stats["far_removed"] = int((far & keep).sum())
     keep &= ~far
     stats["outliers_removed"] = int((~keep).sum())
-    # Horizontal surfaces are sought among every precise point the far test keeps: a table
-    # top's points are often too far apart for the outlier test.
-    surf_pts = points[~far & prec]
+    # Horizontal surfaces are sought among every point the far test keeps: a table top's
+    # points are often too far apart for the outlier test.
+    surf_pts = points[~far]
     points = points[keep]
     vdir = vdir[keep] if vdir is not None else None
     # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
@@ -567,7 +608,11 @@ def build_floorplan(
                 ]
             cell_pts, _, _ = _grid_cells(members, p.grid_m)
             hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
-            if p.obstacle_hull_edge_m and len(cell_pts) >= 4:
+            if float(np.percentile(cy[point_label == c], 95)) <= p.low_hull_m:
+                hull = shapely.convex_hull(shapely.multipoints(cell_pts))
+                if p.box_side_cover > 0 and _is_box(hull, members, p):
+                    hull = hull.minimum_rotated_rectangle
+            elif p.obstacle_hull_edge_m and len(cell_pts) >= 4:
                 # A cluster that follows a wall (a row of cabinets, posters seen off the
                 # wall) is long and thin: its full hull is a wedge across the floor. Hull
                 # edges up to obstacle_hull_edge_m follow it; a closing by
