@@ -56,7 +56,7 @@ class NavigationParams:
     # those within 1 px and from rays 5+ degrees apart 0.5%, and they are 87% of the cloud
     # (the rest are mostly grazing views of table tops and far walls). With 4 px and no
     # angle test, walkable IoU 0.906 and the worst of 24 routes 1.120 x optimal; with
-    # 1 px and 5 degrees 0.955 and 1.022. 0.75 px or 7 degrees let route r10 cross a true
+    # 1 px and 5 degrees 0.956 and 1.019. 0.75 px or 7 degrees let route r10 cross a true
     # obstacle. Tables keep a few top points (FloorplanParams.surface_min_m).
     min_track_length: int = 3
     max_reprojection_error_px: float = 1.0

@@ -81,7 +81,8 @@ class FloorplanParams:
     cluster_gap_m: float = 0.5
     # Inside a dense cluster (median of at least `trim_dense` points within 0.2 m), points
     # with fewer than `trim_min` others within `trim_radius_m` are strays and do not shape
-    # its outline. On full-1's reconstruction, 0.35 / 0.25 / 0.2 / 0.15 m gave walkable IoU
+    # its outline. On full-1's reconstruction (all points within 4 px, before the
+    # precision filter of NavigationParams), 0.35 / 0.25 / 0.2 / 0.15 m gave walkable IoU
     # 0.907 / 0.915 / 0.912 / 0.919, precision 0.993 / 0.991 / 0.982 / 0.977 and routes at
     # most 1.065 / 1.055 / 1.048 / 1.049 x optimal: 0.25 keeps the precision.
     trim_dense: int = 10
@@ -92,7 +93,8 @@ class FloorplanParams:
     # A cluster no higher than this (95th percentile, m) is furniture (a table with its
     # chairs, a desk, a cabinet): its outline is its convex hull. A photo map samples such
     # things at their edges, legs and chair backs, and the concave outline of those left
-    # most of full-1's table_2 walkable. 0: off.
+    # most of full-1's table_2 walkable (its worst route was 1.019 x optimal with either
+    # outline). 0: off.
     low_hull_m: float = 1.3
     # ... or, when two adjacent sides of its minimum rotated rectangle are each lined with
     # points (within 6 cm) along this share of their length, a box seen from two sides
@@ -608,8 +610,13 @@ def build_floorplan(
                 ]
             cell_pts, _, _ = _grid_cells(members, p.grid_m)
             hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
+            # Half a cell: cells are centres of p.grid_m squares.
+            pad = p.grid_m / 2
             if float(np.percentile(cy[point_label == c], 95)) <= p.low_hull_m:
-                hull = shapely.convex_hull(shapely.multipoints(cell_pts))
+                # The points themselves, not their cells: a convex hull needs no binning,
+                # and the half cell it would add lengthened full-1's worst route by 0.3%.
+                hull = shapely.convex_hull(shapely.multipoints(members))
+                pad = 0.0
                 if p.box_side_cover > 0 and _is_box(hull, members, p):
                     hull = hull.minimum_rotated_rectangle
             elif p.obstacle_hull_edge_m and len(cell_pts) >= 4:
@@ -625,8 +632,7 @@ def build_floorplan(
                         hull = hull.buffer(p.hull_close_m, quad_segs=4).buffer(
                             -p.hull_close_m, quad_segs=4
                         )
-            # Half a cell plus the margin: cells are centres of p.grid_m squares.
-            poly = _as_polygon(hull.buffer(p.grid_m / 2 + p.obstacle_margin_m, quad_segs=2))
+            poly = _as_polygon(hull.buffer(pad + p.obstacle_margin_m, quad_segs=2))
             poly = _as_polygon(poly.intersection(room)).simplify(p.simplify_m)
             if poly.is_empty or poly.area < 1e-3:
                 continue
