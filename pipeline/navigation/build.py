@@ -54,7 +54,7 @@ class NavigationParams:
     # together, are too often wrong to shape obstacles. On full-1's reconstruction 1.7% of
     # the points seen 3+ times within 4 px lie more than 5 cm off every true surface; of
     # those within 1 px and from rays 5+ degrees apart 0.5%, and they are 87% of the cloud
-    # (the rest are mostly grazing views of table tops and far walls). With 4 px and no
+    # (the rest include most table-top points, seen at grazing angles). With 4 px and no
     # angle test, walkable IoU 0.906 and the worst of 24 routes 1.120 x optimal; with
     # 1 px and 5 degrees 0.956 and 1.019. 0.75 px or 7 degrees let route r10 cross a true
     # obstacle. Tables keep a few top points (FloorplanParams.surface_min_m).
