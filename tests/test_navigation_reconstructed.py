@@ -36,7 +36,7 @@ def test_floorplan_from_reconstruction(nav_rec_bundle, small_scene):
         small_scene / "ground_truth" / "floorplan.geojson"
     )
     inter = nav.walkable.intersection(walk).area
-    # Measured 0.966 / 0.986 on this cloud; the acceptance figures (full scene, the mapping
+    # Measured 0.968 / 0.985 on this cloud; the acceptance figures (full scene, the mapping
     # step's map) are in bench/bench_navigation.py.
     assert inter / nav.walkable.union(walk).area >= 0.88
     assert inter / nav.walkable.area >= 0.93
