@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
-from service_stack import free_port, local_stack, summary, upload, wait_job  # noqa: E402
+from service_stack import local_stack, summary, upload, wait_job  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "reliability.json"
 
@@ -247,14 +247,6 @@ def main() -> int:
     generate(args.scene, seed=1, size="small")  # rendered once, reused
     home = args.keep or Path(tempfile.mkdtemp(prefix="bench-reliability-"))
     home.mkdir(parents=True, exist_ok=True)
-    rport = free_port()
-    env = {
-        **{k: v for k, v in os.environ.items() if not k.startswith("INDOORNAV_")},
-        "RAY_AUTH_MODE": "disabled",
-        "INDOORNAV_HOME": str(home),
-        "INDOORNAV_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
-        "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",  # every client is 127.0.0.1
-    }
     token = Settings().operator_token.get_secret_value()  # the embedded development one
     auth = {"Authorization": f"Bearer {token}"}
     results: dict = {
@@ -266,7 +258,8 @@ def main() -> int:
     }  # fmt: skip
     map_id = "bench-reliability"
     try:
-        with local_stack(home, env, rport, "bench-rel@%h") as base:
+        inherited = {k: v for k, v in os.environ.items() if not k.startswith("INDOORNAV_")}
+        with local_stack(home, inherited, "bench-rel@%h") as base:
             with httpx.Client(base_url=base, timeout=600, headers=auth) as client:
                 m = client.get(f"/v1/maps/{map_id}")
                 if m.status_code != 200 or not m.json()["current_version"]:

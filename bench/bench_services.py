@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
-from service_stack import free_port, local_stack, summary, upload, wait_job  # noqa: E402
+from service_stack import local_stack, summary, upload, wait_job  # noqa: E402
 
 RESULTS = ROOT / "bench" / "results" / "services.json"
 
@@ -138,22 +138,13 @@ def main() -> int:
 
     home = args.keep or Path(tempfile.mkdtemp(prefix="bench-services-"))
     home.mkdir(parents=True, exist_ok=True)
-    rport = free_port()
-    env = {
-        **os.environ,
-        "RAY_AUTH_MODE": "disabled",
-        "INDOORNAV_HOME": str(home),
-        "INDOORNAV_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
-        # 8 clients on one address: the per-client limit would measure itself.
-        "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",
-    }
     results: dict = {
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "note": "2-core machine shared with other work during the run"},
         "scene": str(args.scene),
     }  # fmt: skip
     try:
-        with local_stack(home, env, rport, "bench@%h") as base:
+        with local_stack(home, dict(os.environ), "bench@%h") as base:
             from contracts.settings import Settings
 
             # The operator may upload, read jobs and maps (the embedded development token).

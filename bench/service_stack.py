@@ -57,10 +57,19 @@ def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
 
 
 @contextmanager
-def local_stack(home: Path, env: dict, redis_port: int, worker_name: str) -> Iterator[str]:
-    """Start redis-server on `redis_port`, a Celery worker and the gateway with `env` (which
-    names that Redis and INDOORNAV_HOME); yields the gateway's base URL and stops all three
-    on the way out. Their output goes to home/bench-processes.log."""
+def local_stack(home: Path, base_env: dict, worker_name: str) -> Iterator[str]:
+    """Start redis-server on a free port, a Celery worker and the gateway with `base_env`
+    plus the settings that tie them together (INDOORNAV_HOME, that Redis, no per-client
+    localise limit: every bench client is 127.0.0.1); yields the gateway's base URL and
+    stops all three on the way out. Their output goes to home/bench-processes.log."""
+    redis_port = free_port()
+    env = {
+        **base_env,
+        "RAY_AUTH_MODE": "disabled",
+        "INDOORNAV_HOME": str(home),
+        "INDOORNAV_REDIS_URL": f"redis://127.0.0.1:{redis_port}/0",
+        "INDOORNAV_LOCALIZE_RATE_PER_MIN": "0",
+    }
     procs: list[subprocess.Popen] = []
     logs = open(home / "bench-processes.log", "ab")  # noqa: SIM115
     gport = free_port()
