@@ -12,7 +12,12 @@ def register(sub) -> None:
         "generate", help="render a library-like room, its photos and its ground truth"
     )
     g.add_argument("--seed", type=int, default=1)
-    g.add_argument("--size", choices=["small", "full"], default="small")
+    g.add_argument(
+        "--size",
+        choices=["small", "full", "varied"],
+        default="small",
+        help="small/full: fixed layouts; varied: a layout drawn from the seed",
+    )
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")
     g.add_argument("--json", action="store_true", help="print the scene summary as JSON")

@@ -55,7 +55,9 @@ QUERY_COUNTS = {
         "blank": 4,
     },
 }
-ROUTE_COUNTS = {"small": 6, "full": 24}
+QUERY_COUNTS["varied"] = QUERY_COUNTS["full"]
+ROUTE_COUNTS = {"small": 6, "full": 24, "varied": 30}
+SIZES = tuple(QUERY_COUNTS)
 GCP_COUNT = 6
 
 
@@ -185,9 +187,7 @@ def make_queries(scene: lay.Scene, shots, size: str, rng) -> list[Query]:
             ):
                 pose = None
         add("novel", True, pose)
-    label = scene.movable[0]
-    moved = next(b for b in scene.with_moved_object().boxes if b.label == label)
-    target = (np.array(moved.min) + np.array(moved.max)) / 2
+    target = _movable_centre(scene)
     for _ in range(counts["moved"]):
         pose = None
         while pose is None:
@@ -282,6 +282,32 @@ def _bar(label: str):
     return progress
 
 
+def scene_and_walk(seed: int, size: str) -> tuple[lay.Scene, list, np.random.Generator]:
+    """The scene, the photographer's walk and the generator that drew it (queries and
+    route cases go on drawing from it). A `varied` layout is drawn again (the next
+    attempt of the same seed) until the walk fits it."""
+    if size != "varied":
+        scene = lay.library(size)
+        rng = np.random.default_rng([seed, 7])
+        return scene, mapping_walk(scene, size, rng), rng
+    for attempt in range(100):
+        scene = lay.varied(seed, attempt)
+        rng = np.random.default_rng([seed, 7, attempt])
+        try:
+            shots = mapping_walk(scene, size, rng)
+        except ValueError:
+            continue
+        if scene.movable and any(_sees(s.pose, _movable_centre(scene)) for s in shots):
+            return scene, shots, rng
+    raise RuntimeError(f"no varied layout of seed {seed} fits the photographer's walk")
+
+
+def _movable_centre(scene: lay.Scene) -> np.ndarray:
+    label = scene.movable[0]
+    moved = next(b for b in scene.with_moved_object().boxes if b.label == label)
+    return (np.array(moved.min) + np.array(moved.max)) / 2
+
+
 def generate(
     out: str | os.PathLike,
     seed: int = 1,
@@ -304,15 +330,13 @@ def generate(
             _log(f"scene: reusing the render in {out}")
             return meta
     if size not in QUERY_COUNTS:
-        raise ValueError(f"unknown scene size {size!r}: small or full")
+        raise ValueError(f"unknown scene size {size!r}: small, full or varied")
     workers = workers or min(2, os.cpu_count() or 1)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     for d in ("images", "queries", "ground_truth"):
         (out / d).mkdir(parents=True, exist_ok=True)
-    scene = lay.library(size)
-    rng = np.random.default_rng([seed, 7])
-    shots = mapping_walk(scene, size, rng)
+    scene, shots, rng = scene_and_walk(seed, size)
     queries = make_queries(scene, shots, size, rng)
     _RENDERERS["main"] = Renderer(scene, seed)
     _RENDERERS["moved"] = Renderer(scene.with_moved_object(), seed)

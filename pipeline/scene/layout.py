@@ -1,9 +1,13 @@
 """The rendered building: a library-like room made of axis-aligned boxes.
 
 Every surface is a face of a box; the room's walls, floor and ceiling are boxes just outside
-the room, so every face that can be seen points into the room. The plan layout is fixed per
-size (so route cases and tests can rely on it); the seed changes every texture, the lights'
-jitter and the photographer's walk.
+the room, so every face that can be seen points into the room. The plan layout of
+`small` and `full` is fixed (so route cases and tests can rely on it); the seed changes every
+texture, the lights' jitter and the photographer's walk. `varied` draws the layout itself
+from the seed (`varied()`): room size and aspect, shelves long and short, tables with chairs
+in the open and against walls, islands of low cabinets, benches, pillars, dense or sparse,
+a darker or lighter floor; so that a floor-plan rule can be judged on rooms it was not
+tuned on.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ NORMALS = {
     "nz": (0, 0, -1),
 }
 # Kinds whose footprint blocks walking.
-OBSTACLE_KINDS = ("shelf", "table", "chair", "cabinet", "pillar", "desk")
+OBSTACLE_KINDS = ("shelf", "table", "chair", "cabinet", "pillar", "desk", "bench")
 
 
 @dataclass(frozen=True)
@@ -70,6 +74,12 @@ class Scene:
     blank_spans: tuple[tuple[str, float, float], ...] = ()
     # The object moved for the `moved` query variant and by how much (dx, dz).
     movable: tuple[str, float, float] | None = None
+    # Floor tile colour (RGB); the default is the pale, low-contrast floor of small/full.
+    floor_rgb: tuple[int, int, int] = (172, 165, 152)
+    # The photographer's aisles (`varied`): x of each aisle walked from z = aisle_z[0] to
+    # aisle_z[1] and back, with transits along aisle_z[0] between them.
+    aisles: tuple[float, ...] = ()
+    aisle_z: tuple[float, float] = (0.0, 0.0)
 
     @property
     def room(self) -> Polygon:
@@ -255,6 +265,252 @@ def library(size: str) -> Scene:
     raise ValueError(f"unknown scene size {size!r} (small or full)")
 
 
+def _bench(label: str, x0, z0, x1, z1, h: float = 0.45) -> Box:
+    return Box(label, "bench", (x0, 0, z0), (x1, h, z1), default="wood", obstacle=True)
+
+
+# `varied` rooms: the photographer's loop runs LOOP_M from the walls; furniture against a
+# wall is at most WALL_DEPTH_M deep, so the loop keeps its 0.3 m clearance.
+LOOP_M = 1.5
+WALL_DEPTH_M = 1.1
+DENSITY = {  # free gap between two columns of interior furniture (m), chance of a gap column
+    "sparse": ((2.4, 3.4), 0.3),
+    "medium": ((1.9, 2.6), 0.15),
+    "dense": ((1.6, 2.0), 0.0),
+}
+
+
+class _Boxes:
+    """Boxes of a drawn layout, with fresh labels per kind."""
+
+    def __init__(self):
+        self.boxes: list[Box] = []
+        self.n: dict[str, int] = {}
+
+    def label(self, kind: str) -> str:
+        self.n[kind] = self.n.get(kind, 0) + 1
+        return f"{kind}_{self.n[kind]}"
+
+    def table_group(self, rng, cx, cz, long_x: bool, sides=(True, True),
+                    depth=(0.7, 0.9), tuck=(0.12, 0.32)) -> list[Box]:  # fmt: skip
+        """A table (long side along x or z) with 0-2 chairs on each long side; `sides`
+        says which long sides may have chairs (negative, positive), `tuck` how far a
+        chair's centre stands out from the table's edge (m). Returns the boxes added."""
+        start = len(self.boxes)
+        a, b = rng.uniform(1.2, 1.8), rng.uniform(*depth)
+        sx, sz = (a, b) if long_x else (b, a)
+        self.boxes += _table(self.label("table"), cx, cz, sx, sz, rng.uniform(0.72, 0.78))
+        for sgn, ok in zip((-1, 1), sides, strict=True):
+            if not ok:
+                continue
+            k = int(rng.choice([0, 1, 1, 2, 2]))
+            offs = [0.0] if k == 1 else [-a / 4, a / 4] if k == 2 else []
+            for o in offs:
+                o += rng.uniform(-0.08, 0.08)
+                d = b / 2 + rng.uniform(*tuck)  # chair centre from the table centre
+                if long_x:
+                    self.boxes += _chair(self.label("chair"), cx + o, cz + sgn * d,
+                                         "pz" if sgn < 0 else "nz")  # fmt: skip
+                else:
+                    self.boxes += _chair(self.label("chair"), cx + sgn * d, cz + o,
+                                         "px" if sgn < 0 else "nx")  # fmt: skip
+        return self.boxes[start:]
+
+
+def _footprint_bounds(boxes: list[Box]) -> tuple[float, float, float, float]:
+    return (min(b.min[0] for b in boxes), min(b.min[2] for b in boxes),
+            max(b.max[0] for b in boxes), max(b.max[2] for b in boxes))  # fmt: skip
+
+
+def _column(rng, kind: str, x0: float, z0: float, z1: float, H: float) -> list[Box]:
+    """One column of interior furniture starting at x = x0 within z0..z1 (boxes only; the
+    caller checks the column's width)."""
+    c = _Boxes()
+    c.n = _column.counts  # labels stay unique across columns
+    zl = z1 - z0
+    if kind == "shelves":
+        d, h = rng.uniform(0.45, 0.6), rng.uniform(1.5, 2.2)
+        if zl > 4.5 and rng.random() < 0.5:  # two short cases with a cross aisle
+            gap = rng.uniform(1.3, 1.8)
+            la = rng.uniform(1.4, zl - gap - 1.4)
+            c.boxes.append(_shelf_row(c.label("shelf"), x0, z0, x0 + d, z0 + la, h))
+            c.boxes.append(_shelf_row(c.label("shelf"), x0, z0 + la + gap, x0 + d, z1, h))
+        else:
+            length = rng.uniform(max(1.5, 0.5 * zl), zl)
+            s = z0 + rng.uniform(0, zl - length)
+            c.boxes.append(_shelf_row(c.label("shelf"), x0, s, x0 + d, s + length, h))
+    elif kind == "tables":
+        long_x = bool(rng.random() < 0.5)
+        n = 1 if zl < 4.0 else int(rng.integers(1, 3))
+        half = 1.1 if long_x else 0.7  # half width in x with chairs
+        for k in range(n):
+            cz = z0 + (k + 0.5) * zl / n + rng.uniform(-0.2, 0.2)
+            c.table_group(rng, x0 + half, cz, long_x)
+    elif kind == "cabinets":
+        n = int(rng.integers(1, 4))
+        zc = z0 + rng.uniform(0.3, max(0.31, zl - 2.0))
+        w, zz = rng.uniform(0.45, 0.9), zc
+        for _ in range(n):
+            length = rng.uniform(0.6, 1.3)
+            if zz + length > z1:
+                break
+            c.boxes.append(_cabinet(c.label("cabinet"), x0, zz, x0 + w, zz + length,
+                                    rng.uniform(0.8, 1.3), "px" if rng.random() < 0.5 else "nx"))  # fmt: skip
+            zz += length + rng.choice([0.0, 0.0, 0.15])
+    elif kind == "benches":
+        for _ in range(int(rng.integers(1, 3))):
+            length = rng.uniform(1.2, 2.0)
+            s = z0 + rng.uniform(0, zl - length)
+            if any(b.min[2] < s + length + 0.8 and s < b.max[2] + 0.8 for b in c.boxes):
+                continue
+            c.boxes.append(_bench(c.label("bench"), x0, s, x0 + 0.4, s + length))
+    elif kind == "pillars":
+        sz = rng.uniform(0.35, 0.6)
+        for k in range(int(rng.integers(1, 3))):
+            cz = z0 + (k + 0.5) * zl / 2 + rng.uniform(-0.5, 0.5) if zl > 3 else (z0 + z1) / 2
+            c.boxes.append(_pillar(c.label("pillar"), x0 + sz / 2, cz, H, sz))
+            if zl <= 3:
+                break
+    elif kind == "desk":
+        w, length = rng.uniform(0.6, 0.9), rng.uniform(1.2, 2.0)
+        s = z0 + rng.uniform(0, max(0.0, zl - length))
+        c.boxes.append(_desk(c.label("desk"), x0, s, x0 + w, s + min(length, zl)))
+    return c.boxes
+
+
+_column.counts = {}
+
+
+def _wall_items(rng, b: _Boxes, W: float, D: float, H: float, keep_free) -> None:
+    """Furniture against the walls: wall cases, low cabinets, tables with chairs. Along
+    each wall, items and gaps alternate; `keep_free` (plan polygons) stay empty."""
+    for wall in ("north", "west", "south", "east"):
+        length = W if wall in ("north", "south") else D
+        s = rng.uniform(1.2, 2.0)  # corners stay free: the walls' items never meet
+        while s < length - 2.2:
+            kind = rng.choice(["gap", "wallcase", "cabinet", "table"], p=[0.35, 0.3, 0.2, 0.15])
+            size = rng.uniform(1.2, 4.0) if kind != "table" else 1.9
+            size = min(size, length - 1.2 - s)
+            if kind == "gap" or size < 1.0:
+                s += rng.uniform(0.8, 2.5)
+                continue
+            depth = {"wallcase": rng.uniform(0.35, 0.45), "cabinet": rng.uniform(0.45, 0.6),
+                     "table": rng.uniform(0.6, 0.75)}[kind]  # fmt: skip
+            # (a, b) along the wall, (0, depth) away from it, as plan x/z boxes.
+            if wall == "north":
+                x0, z0, x1, z1, front = s, D - depth, s + size, D, "nz"
+            elif wall == "south":
+                x0, z0, x1, z1, front = s, 0.0, s + size, depth, "pz"
+            elif wall == "west":
+                x0, z0, x1, z1, front = 0.0, s, depth, s + size, "px"
+            else:
+                x0, z0, x1, z1, front = W - depth, s, W, s + size, "nx"
+            # Chairs in front of a wall table reach 0.35 m further.
+            reach = 0.4 if kind == "table" else 0.0
+            grown = box(x0 - reach, z0 - reach, x1 + reach, z1 + reach)
+            if any(grown.intersects(k) for k in keep_free):
+                s += size + 0.5
+                continue
+            if kind == "wallcase":
+                b.boxes.append(_wall_case(b.label("wallcase"), x0, z0, x1, z1,
+                                          rng.uniform(1.8, min(2.4, H - 0.3)), front))  # fmt: skip
+            elif kind == "cabinet":
+                b.boxes.append(_cabinet(b.label("cabinet"), x0, z0, x1, z1,
+                                        rng.uniform(0.8, 1.3), front))  # fmt: skip
+            else:
+                cx, cz = (x0 + x1) / 2, (z0 + z1) / 2
+                long_x = wall in ("north", "south")
+                # Chairs only on the side away from the wall, tucked in: the group stays
+                # within WALL_DEPTH_M of the wall.
+                away_neg = wall in ("north", "east")
+                group = b.table_group(rng, cx, cz, long_x, sides=(away_neg, not away_neg),
+                                      depth=(0.6, 0.75), tuck=(0.1, 0.18))  # fmt: skip
+                tb = group[0]
+                dx = {"west": -tb.min[0], "east": W - tb.max[0]}.get(wall, 0.0)
+                dz = {"south": -tb.min[2], "north": D - tb.max[2]}.get(wall, 0.0)
+                del b.boxes[-len(group) :]
+                b.boxes += [k.moved(dx, dz) for k in group]
+            s += size + rng.uniform(0.3, 1.5)
+
+
+def _spread(n: int, k: int) -> list[int]:
+    """Up to k of range(n), evenly spread (the photographer walks at most k aisles)."""
+    if n <= k:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, k)})
+
+
+def varied(seed: int, attempt: int = 0) -> Scene:
+    """A library-like room drawn from `seed`: its size and aspect, the furniture and its
+    density, the floor's tone. Interior furniture stands in columns along z with the
+    photographer's aisles between them; furniture against the walls is at most
+    WALL_DEPTH_M deep. `attempt` draws another layout for the same seed (the generator
+    retries when the photographer's walk does not fit)."""
+    rng = np.random.default_rng([seed, 11, attempt])
+    W = float(rng.uniform(11.0, 19.0))
+    D = float(np.clip(W / rng.uniform(1.2, 2.0), 8.0, 12.5))
+    H = float(rng.uniform(2.7, 3.3))
+    density = str(rng.choice(list(DENSITY)))
+    (gap_lo, gap_hi), p_gap = DENSITY[density]
+    m = LOOP_M
+    za, zb = m + 0.9, D - m - 0.9  # the aisles' ends and the transit line
+    z0, z1 = za + 0.5, zb - 0.5  # interior furniture
+    boxes = _room_shell(W, D, H)
+    _column.counts = {}
+    kinds = ["shelves", "tables", "cabinets", "benches", "pillars", "desk"]
+    weights = np.array([0.34, 0.26, 0.16, 0.08, 0.1, 0.06])
+    x = m + rng.uniform(0.7, 1.4)
+    aisles: list[float] = []
+    interior: list[Box] = []
+    while True:
+        if rng.random() < p_gap:
+            x += rng.uniform(0.8, 1.6)
+            continue
+        kind = str(rng.choice(kinds, p=weights))
+        col = _column(rng, kind, x, z0, z1, H)
+        if not col:
+            continue
+        x0, _, x1, _ = _footprint_bounds(col)
+        if x1 > W - m - 0.7:
+            break
+        # Columns start at x but chairs may reach back past it: shift the column so its
+        # footprint starts at x.
+        col = [b.moved(x - x0, 0.0) for b in col]
+        x1 += x - x0
+        interior += col
+        gap = rng.uniform(gap_lo, gap_hi)
+        aisles.append(x1 + gap / 2)
+        x = x1 + gap
+    # The aisle after the last column, when the loop does not pass close by.
+    if aisles and aisles[-1] > W - m - 0.9:
+        aisles.pop()
+    # Blank stretches of wall for the `blank` queries, kept free of wall furniture.
+    e0 = float(rng.uniform(1.2, D - 2.6))
+    s0 = float(rng.uniform(1.2, W - 2.6))
+    keep_free = [box(W - 1.2, e0 - 0.3, W, e0 + 1.7), box(s0 - 0.9, 0.0, s0 + 1.3, 1.2)]
+    walls = _Boxes()
+    walls.n = _column.counts
+    _wall_items(rng, walls, W, D, H, keep_free)
+    boxes += interior + walls.boxes
+    tone = float(rng.uniform(0.45, 1.15))  # darker ... lighter than the default floor
+    floor_rgb = tuple(int(np.clip(c * tone, 30, 235)) for c in (172, 165, 152))
+    chairs = [b.label for b in boxes if b.kind == "chair"]
+    movable_label = (chairs or [b.label for b in boxes if b.obstacle and b.kind != "pillar"])[0]
+    return Scene(
+        f"library-varied-{seed}",
+        W,
+        D,
+        H,
+        tuple(boxes),
+        _lamps(W, D, H, float(rng.uniform(3.0, 4.5))),
+        blank_spans=(("wall_east", e0, e0 + 1.4), ("wall_south", s0 + 0.2, s0 + 1.6)),
+        movable=(movable_label, -0.5, -0.3),
+        floor_rgb=floor_rgb,
+        aisles=tuple(aisles[k] for k in _spread(len(aisles), 4)),
+        aisle_z=(za, zb),
+    )
+
+
 def annex() -> Scene:
     """A room that is never mapped: the source of the `outside` negative queries."""
     W, D, H = 9.0, 7.0, 2.8
@@ -299,4 +555,13 @@ def angle_wrap(a: float) -> float:
     return (a + 180.0) % 360.0 - 180.0
 
 
-__all__ = ["Box", "Scene", "library", "annex", "face_frame", "free_of_obstacles", "angle_wrap"]
+__all__ = [
+    "Box",
+    "Scene",
+    "library",
+    "varied",
+    "annex",
+    "face_frame",
+    "free_of_obstacles",
+    "angle_wrap",
+]

@@ -76,7 +76,7 @@ def _material(
         spans = [(a, c) for label, a, c in scene.blank_spans if label == b.label]
         return tx.wall(rng, w_m, h_m, PPM, spans)
     if name == "floor":
-        return tx.floor(rng, w_m, h_m, PPM * 0.6)
+        return tx.floor(rng, w_m, h_m, PPM * 0.6, scene.floor_rgb)
     if name == "ceiling":
         lamps = [(x - b.min[0], z - b.min[2]) for x, _, z in scene.lights]
         return tx.ceiling(rng, w_m, h_m, PPM * 0.4, lamps)

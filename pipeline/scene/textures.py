@@ -209,10 +209,11 @@ def wall(rng, w_m, h_m, ppm, blank_spans=()) -> np.ndarray:
     return img
 
 
-def floor(rng, w_m, h_m, ppm) -> np.ndarray:
-    """Large pale tiles, faint grout and a little speckle: low contrast on purpose."""
+def floor(rng, w_m, h_m, ppm, rgb=(172, 165, 152)) -> np.ndarray:
+    """Large tiles (pale by default), faint grout and a little speckle: low contrast on
+    purpose."""
     w, h = _size(w_m, h_m, ppm)
-    base = np.array([172, 165, 152], np.float32)
+    base = np.array(rgb, np.float32)
     img = np.empty((h, w, 3), np.float32)
     img[:] = base
     tile = 0.6 * ppm

@@ -125,10 +125,14 @@ def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot
     w.walk(loop, -45.0, "loop_ccw", closed=True)
     w.walk([loop[0], *loop[:0:-1]], -45.0, "loop_cw", closed=True)  # back the other way
     # The aisles between and beside the bookcases, up one side and back down the other.
-    shelf_x = sorted(b.min[0] for b in scene.boxes if b.label.startswith("shelf_"))
-    aisles = [x + 0.5 + 0.85 for x in shelf_x[:-1]]
-    z_south, z_north = 2.4, 10.6
-    za, zb = z_south, z_north
+    if scene.aisles:  # a drawn layout (layout.varied) says where its aisles are
+        aisles, (za, zb) = list(scene.aisles), scene.aisle_z
+        if not aisles:
+            return w.shots
+    else:
+        shelf_x = sorted(b.min[0] for b in scene.boxes if b.label.startswith("shelf_"))
+        aisles = [x + 0.5 + 0.85 for x in shelf_x[:-1]]
+        za, zb = 2.4, 10.6
     w.walk([(m, m), (aisles[0], za)], 0.0, "transit")
     for k, x in enumerate(aisles):
         w.walk([(x, za), (x, zb)], 50.0, "aisle")
