@@ -1,5 +1,6 @@
 """Navigation mesh build (build side): the walkable area shrunk by the agent radius,
-triangulated with `triangle` (constrained Delaunay, with adjacency).
+triangulated by GEOS through shapely (constrained Delaunay, no added vertices; adjacency
+from shared edges; `triangulate.triangulate_free_space`).
 
 Parameters (units, limits):
 - `agent_radius_m` (m, >= 0): clearance kept from every obstacle and wall; default 0.25.
@@ -8,6 +9,9 @@ Parameters (units, limits):
   around one, at a few extra vertices per corner.
 - `max_area_m2` (m^2, > 0 or None): largest triangle. Small triangles make the A* corridor
   follow the true geodesic more closely; None leaves the plain constrained triangulation.
+  GEOS refines nothing, so the free space is cut along a lattice of equilateral
+  triangles of this area first (no triangle inside one is larger) and the pieces'
+  triangulations joined without T-junctions (`triangulate.py`).
 - `grid_cell_m` (m, > 0): cell of the point-location grid.
 """
 
@@ -21,6 +25,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 
 from pipeline.navigation.meshfile import NavMesh
+from pipeline.navigation.triangulate import triangulate_free_space
 
 
 class NavMeshBuildError(ValueError):
@@ -32,7 +37,6 @@ class NavMeshParams:
     agent_radius_m: float = 0.25
     quad_segs: int = 8
     max_area_m2: float | None = 1.0
-    min_angle_deg: float = 20.0
     grid_cell_m: float = 0.5
     # Pieces of free space smaller than this are dropped (m^2): nobody stands there.
     min_piece_m2: float = 0.05
@@ -54,24 +58,6 @@ def shrink_walkable(walkable: Polygon | MultiPolygon, p: NavMeshParams) -> Multi
             f"no free space is left for an agent of radius {p.agent_radius_m} m"
         )
     return MultiPolygon(parts)
-
-
-def _pslg(free: MultiPolygon) -> dict:
-    verts, segs, holes = [], [], []
-    for poly in free.geoms:
-        for k, ring in enumerate([poly.exterior, *poly.interiors]):
-            xy = np.asarray(ring.coords)[:-1]
-            n0 = len(verts)
-            verts.extend(xy.tolist())
-            n = len(xy)
-            segs.extend([[n0 + i, n0 + (i + 1) % n] for i in range(n)])
-            if k > 0:
-                # A point strictly inside the hole tells Triangle what to eat.
-                holes.append(list(Polygon(ring).representative_point().coords[0]))
-    out = {"vertices": np.array(verts), "segments": np.array(segs)}
-    if holes:
-        out["holes"] = np.array(holes)
-    return out
 
 
 def _grid(vertices: np.ndarray, triangles: np.ndarray, cell: float):
@@ -154,21 +140,12 @@ def build_navmesh(
     walkable: Polygon | MultiPolygon, params: NavMeshParams | None = None, meta: dict | None = None
 ) -> NavMesh:
     """Triangulate the walkable area shrunk by the agent radius."""
-    import triangle as tr
-
     p = params or NavMeshParams()
     t0 = time.perf_counter()
     free = shrink_walkable(walkable, p)
-    opts = f"pnq{p.min_angle_deg:g}" + (f"a{p.max_area_m2:g}" if p.max_area_m2 else "")
-    t = tr.triangulate(_pslg(free), opts)
-    verts = np.asarray(t["vertices"], dtype=float)
-    tris = np.asarray(t["triangles"], dtype=np.int64)
-    nbrs = np.asarray(t["neighbors"], dtype=np.int64)
-    # Counter-clockwise triangles make the funnel's left/right tests uniform.
-    a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
-    cw = ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])) < 0
-    tris[cw] = tris[cw][:, [0, 2, 1]]
-    nbrs[cw] = nbrs[cw][:, [0, 2, 1]]
+    # Counter-clockwise triangles (they make the funnel's left/right tests uniform);
+    # neighbors[t, k] is across the edge opposite corner k, -1 at a wall.
+    verts, tris, nbrs = triangulate_free_space(free, p.max_area_m2)
     lo, shape, indptr, indices = _grid(verts, tris, p.grid_cell_m)
     vg_nodes, vg_prev, vg_next, vg_dist, vg_pred = visibility_graph(free)
     info = dict(meta or {})

@@ -6,10 +6,12 @@
   length until the first one it sees: that one is optimal.
 - `funnel`: A* over the triangles, then the funnel (string pulling) through the corridor.
   Fast but not optimal when A* picks the wrong side of an obstacle (measured up to ~5%
-  longer on the library scene; see bench/bench_navigation.py).
+  longer on the library scene with the former Triangle mesh, bench/bench_navigation.py;
+  with the GEOS mesh, 500 random pairs on full-1's true plan: mean 1.005, p95 1.022,
+  max 1.13 x the exact length).
 
 Only the artefact module is imported from the navigation package: a service that answers
-routes never loads the build code (triangle, open3d).
+routes never loads the build code (open3d).
 
 - A start or goal off the mesh is moved to the nearest free point if that is within
   `max_snap_m` (default 1 m); farther away is a `RouteError` that says how far.
