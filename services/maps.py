@@ -194,29 +194,36 @@ def top_view(versions: MapVersions, map_id: str) -> dict[str, Any]:
         stats = json.loads((bundle / mb.STATS).read_text()) if (bundle / mb.STATS).exists() else {}
         tv["metric"] = stats.get("metric")
         tv["map_version"] = version
-        tv["obstacles"], tv["boundary"] = _floorplan_outlines(versions, map_id)
+        tv.update(_floorplan_outlines(versions, map_id))
         return tv
 
     return versions.loaded(map_id, "topview", load)[1]
 
 
-def _floorplan_outlines(versions: MapVersions, map_id: str) -> tuple[list, list]:
+def _floorplan_outlines(versions: MapVersions, map_id: str) -> dict[str, Any]:
+    """The floor plan for the top view: `obstacles` and `boundary` (their outer rings),
+    `unknown` (every ring, outer and holes, of the area no camera saw, to be filled
+    even-odd) as lists of [x, z] rings, and `unknown_m2` (0 for plans without it)."""
     try:
         nav = navigation_of(versions, map_id)
     except NotAvailable:
-        return [], []
+        return {"obstacles": [], "boundary": [], "unknown": [], "unknown_m2": 0.0}
     gj = nav.floorplan_geojson()
-    obstacles, boundary = [], []
+    obstacles, boundary, unknown = [], [], []
     for f in gj.get("features", []):
-        kind = f.get("properties", {}).get("kind")
-        geom = f.get("geometry", {})
-        rings = []
+        kind = (f.get("properties") or {}).get("kind")
+        geom = f.get("geometry") or {}
+        polys = []
         if geom.get("type") == "Polygon":
-            rings = [geom["coordinates"][0]]
+            polys = [geom["coordinates"]]
         elif geom.get("type") == "MultiPolygon":
-            rings = [poly[0] for poly in geom["coordinates"]]
+            polys = geom["coordinates"]
+        polys = [p for p in polys if p]  # an empty Polygon has no rings
         if kind == "obstacle":
-            obstacles.extend(rings)
+            obstacles.extend(p[0] for p in polys)
         elif kind == "boundary":
-            boundary.extend(rings)
-    return obstacles, boundary
+            boundary.extend(p[0] for p in polys)
+        elif kind == "unknown":
+            unknown.extend(ring for p in polys for ring in p)
+    return {"obstacles": obstacles, "boundary": boundary, "unknown": unknown,
+            "unknown_m2": round(float(nav.unknown.area), 2)}  # fmt: skip

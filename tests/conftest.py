@@ -329,3 +329,53 @@ def inproc_app(redis_url, tmp_path, monkeypatch):
 
     yield make
     reset_caches()
+
+
+@pytest.fixture(scope="session")
+def svc_unknown_map(svc_stack, svc_built_map, tmp_path_factory) -> dict:
+    """The small map published again as map "small-unknown", its floor plan with an
+    `unknown` area (never seen by a camera) as the floor-plan builder writes it: one feature,
+    left out of the walkable area and so out of the mesh (rebuilt from it). The area is the
+    two room corners farthest from every camera, joined to whatever the builder already
+    marked unknown (until it emits the kind, nothing), so that the test always has some.
+    Returns {"map", "unknown" (shapely), "floorplan"}."""
+    import json
+
+    from shapely.geometry import Point, box, mapping
+    from shapely.ops import unary_union
+
+    from pipeline import mapbundle
+    from pipeline.navigation import meshfile
+    from pipeline.navigation.navmesh import NavMeshParams, build_navmesh
+    from pipeline.navigation.views import Views
+
+    store = svc_stack.store()
+    d = tmp_path_factory.mktemp("unknown-map") / "bundle"
+    mapbundle.fetch(store, svc_built_map["map_id"], None, d)
+    fp = json.loads((d / meshfile.FLOORPLAN).read_text())
+    boundary, obstacles, walkable = meshfile.load_floorplan_geojson(fp)
+    cams = Views.load(d / meshfile.VIEWS).centers[:, [0, 2]]
+    x0, z0, x1, z1 = boundary.bounds
+    side = 1.5
+    corners = [box(x, z, x + side, z + side) for x in (x0, x1 - side) for z in (z0, z1 - side)]
+    corners.sort(key=lambda c: -min(c.distance(Point(p)) for p in cams))
+    seen = unary_union([o for o, _ in obstacles])
+    corner_area = unary_union([c.intersection(boundary) for c in corners[:2]])
+    unknown = unary_union([corner_area.difference(seen), meshfile.load_unknown(fp)])
+    walkable = walkable.difference(unknown)
+    keep = [f for f in fp["features"] if f["properties"].get("kind") not in ("walkable", "unknown")]
+    fp["features"] = keep + [
+        {"type": "Feature", "geometry": mapping(g),
+         "properties": {"kind": k, "area_m2": round(g.area, 3)}}
+        for k, g in (("walkable", walkable), ("unknown", unknown))
+    ]  # fmt: skip
+    (d / meshfile.FLOORPLAN).write_text(json.dumps(fp))
+    radius = meshfile.load_navmesh(d / meshfile.NAVMESH).agent_radius_m
+    mesh = build_navmesh(walkable, NavMeshParams(agent_radius_m=radius))
+    meshfile.save_navmesh(mesh, d / meshfile.NAVMESH)
+    map_id = "small-unknown"
+    src = f"maps/{svc_built_map['map_id']}/photos/"
+    for key in store.list(src):  # the instruction photos come from the map's uploads
+        store.put_bytes(f"maps/{map_id}/photos/" + key[len(src) :], store.get_bytes(key))
+    mapbundle.publish(store, map_id, d)
+    return {"map": map_id, "unknown": unknown, "floorplan": fp}

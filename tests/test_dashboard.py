@@ -4,11 +4,15 @@ Screenshots go to tests/artifacts/."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
 
+import httpx
+import numpy as np
 import pytest
+from shapely.geometry import Point, mapping, shape
 
 pytestmark = pytest.mark.slow
 
@@ -23,6 +27,12 @@ ARTIFACTS = Path(__file__).parent / "artifacts"
 def _signed_in(svc_stack) -> str:
     """The operator's link fragment: the page moves the token into the tab's session."""
     return "#token=" + svc_stack.operator_headers["Authorization"].split(" ", 1)[1]
+
+
+def _rings(geom) -> list[list[list[float]]]:
+    """Every ring (outer, then holes) of a Polygon or MultiPolygon, as the API gives them."""
+    return [[list(c) for c in ring] for poly in getattr(geom, "geoms", [geom])
+            for ring in mapping(poly)["coordinates"]]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +96,58 @@ def test_dashboard_follows_the_build_and_draws_the_map(browser, svc_stack, svc_b
     )
     assert inked > 0.02, inked
     assert page.inner_text("#stats").count("yes (GCP)") == 1
+    # The never-seen area as the builder wrote it (none: nothing drawn, nothing said).
+    fp = httpx.get(f"{svc_stack.base_url}/v1/maps/small/floorplan.geojson", timeout=60).json()
+    rings = sum((_rings(shape(f["geometry"])) for f in fp["features"]
+                 if f["properties"]["kind"] == "unknown"), [])  # fmt: skip
+    assert page.get_attribute("#topview", "data-unknown") == str(len(rings))
+    assert ("never seen" in page.inner_text("#tvnote")) == bool(rings)
     page.screenshot(path=ARTIFACTS / "dashboard_map.png", full_page=True)
+    page.close()
+
+
+def test_dashboard_top_view_draws_the_unknown_area(browser, svc_stack, svc_unknown_map):
+    """A floor plan with an `unknown` area (never seen by a camera): the top view's data
+    carries its rings, the page fills them hatched grey-blue and the legend names them."""
+    m, unknown = svc_unknown_map["map"], svc_unknown_map["unknown"]
+    tv = httpx.get(f"{svc_stack.base_url}/v1/maps/{m}/qa/topview", timeout=300,
+                   headers=svc_stack.operator_headers).json()  # fmt: skip
+    expected = _rings(unknown)
+    assert len(expected) >= 2  # two corners
+    assert sorted(tv["unknown"]) == sorted(json.loads(json.dumps(expected)))
+    assert tv["unknown_m2"] == pytest.approx(unknown.area, abs=0.01)
+    assert len(tv["obstacles"]) >= 1 and len(tv["boundary"]) == 1  # the rest as before
+
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.goto(f"{svc_stack.base_url}/dashboard/maps/{m}{_signed_in(svc_stack)}")
+    page.wait_for_selector("canvas[data-drawn]", timeout=120_000)
+    assert page.get_attribute("#topview", "data-unknown") == str(len(expected))
+    assert "unknown (never seen)" in page.inner_text(".legend")
+    page.wait_for_function("() => document.getElementById('tvnote').textContent.length > 0")
+    assert "m² never seen" in page.inner_text("#tvnote")
+
+    # Pixels well inside the area, read back from the canvas at the page's own scale.
+    inner = unknown.buffer(-0.15)
+    x0, z0, x1, z1 = inner.bounds
+    pts = [[float(x), float(z)] for x in np.arange(x0, x1, 0.05) for z in np.arange(z0, z1, 0.05)
+           if inner.contains(Point(x, z))]  # fmt: skip
+    assert len(pts) > 100
+    rgb = page.evaluate(
+        """([pts, extent]) => { const c = document.getElementById('topview');
+             const g = c.getContext('2d'), W = c.clientWidth, k = c.width / W;
+             const s = W / (extent[2] - extent[0]);
+             return pts.map(([x, z]) => Array.from(g.getImageData(
+               Math.floor((x - extent[0]) * s * k), Math.floor((z - extent[1]) * s * k), 1, 1).data)); }""",
+        [pts, tv["extent"]],
+    )
+    # Grey-blue (blue above red): neither the white background, the yellow-to-red coverage,
+    # the grey obstacles nor the dark points alone.
+    bluish = [p for p in rgb if p[3] == 255 and p[2] - p[0] >= 15]
+    assert len(bluish) > 0.8 * len(rgb), rgb[:20]
+    hatch = [p for p in rgb if p[2] - p[0] >= 40]  # the darker diagonals
+    assert 0.05 * len(rgb) < len(hatch) < 0.7 * len(rgb), len(hatch) / len(rgb)
+    page.screenshot(path=ARTIFACTS / "dashboard_map_unknown.png", full_page=True)
+    page.locator("#topview").screenshot(path=ARTIFACTS / "dashboard_topview_unknown.png")
     page.close()
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from shapely.geometry import Point, shape
+from shapely.geometry import LineString, Point, shape
 
 pytestmark = pytest.mark.slow
 
@@ -463,3 +463,78 @@ def test_an_api_key_comes_with_the_link(phone_browser, svc_stack, mobile_map, sm
     finally:
         stop_proc(proc, timeout=30)
         log.close()
+
+
+def _canvas_rgb(page, canvas: str, pts: list[list[float]]) -> list[list[int]]:
+    """The canvas's pixels at plan points [x, z], placed by the minimap's own data-view."""
+    return page.evaluate(
+        """([id, pts]) => { const c = document.getElementById(id);
+             const [ox, oz, s, xmin, zmin] = c.dataset.view.split(',').map(Number);
+             const k = c.width / c.clientWidth, g = c.getContext('2d');
+             return pts.map(([x, z]) => Array.from(g.getImageData(
+               Math.floor((ox + (x - xmin) * s) * k), Math.floor((oz + (z - zmin) * s) * k),
+               1, 1).data)); }""",
+        [canvas, pts],
+    )
+
+
+def test_minimap_draws_the_never_seen_area(
+    phone_browser, svc_stack, svc_unknown_map, mobile_map, small_scene
+):
+    """A floor plan with an `unknown` area (never seen by a camera): both minimaps fill it
+    hatched grey-blue, unlike the outside, the floor and the obstacles, and the route keeps
+    out of it."""
+    base, m, unknown = svc_stack.base_url, svc_unknown_map["map"], svc_unknown_map["unknown"]
+    walkable = [shape(f["geometry"]) for f in svc_unknown_map["floorplan"]["features"]
+                if f["properties"]["kind"] == "walkable"][0]  # fmt: skip
+    free = walkable.buffer(-0.4)
+    spot = max(getattr(free, "geoms", [free]), key=lambda g: g.area).representative_point()
+    poi = {"id": "u-desk", "name": "Help desk", "position": [spot.x, 0.0, spot.y]}
+    r = httpx.post(f"{base}/v1/maps/{m}/pois", json=poi, timeout=30,
+                   headers=svc_stack.operator_headers)  # fmt: skip
+    assert r.status_code == 201, r.text
+
+    inner = unknown.buffer(-0.15)
+    x0, z0, x1, z1 = inner.bounds
+    pts = [[float(x), float(z)] for x in np.arange(x0, x1, 0.05) for z in np.arange(z0, z1, 0.05)
+           if inner.contains(Point(x, z))]  # fmt: skip
+    assert len(pts) > 100
+    fill, hatch = np.array([0xB4, 0xC0, 0xD2]), np.array([0x6F, 0x7F, 0x9B])  # minimap.ts
+
+    def check(canvas: str) -> None:
+        drawn = page.get_attribute(f"#{canvas}", "data-drawn") or ""
+        assert "unknown" in drawn and "plan" in drawn, drawn
+        rgb = np.array(_canvas_rgb(page, canvas, pts))[:, :3].astype(int)
+        # Grey-blue, blue well above red: not the light grey outside (#d9dde3), the floor
+        # or the brown obstacles.
+        assert np.mean(rgb[:, 2] - rgb[:, 0] >= 20) > 0.8, rgb[:20].tolist()
+        near_fill = np.abs(rgb - fill).max(axis=1) <= 12
+        near_hatch = np.abs(rgb - hatch).max(axis=1) <= 20
+        assert near_fill.mean() > 0.3 and near_hatch.mean() > 0.05, (near_fill.mean(),
+                                                                     near_hatch.mean())  # fmt: skip
+
+    page = _phone(phone_browser)
+    page.goto(f"{base}/app/?map={m}")
+    page.wait_for_selector(f"#places button[data-poi='{poi['id']}']", state="attached")
+    _locate(page, small_scene, mobile_map["good"][0])
+    page.wait_for_selector("#screen-here:not([hidden])", timeout=120_000)
+    _wait_idle(page)
+    check("minimap-here")
+    _shot(page, "20_unknown_located")
+
+    page.click(f"#places button[data-poi='{poi['id']}']")
+    page.wait_for_selector("#screen-route:not([hidden])")
+    _wait_idle(page)
+    assert "path" in (page.get_attribute("#minimap-route", "data-drawn") or "")
+    check("minimap-route")
+    page.locator("#minimap-route").screenshot(path=SHOTS / "21_unknown_route_minimap.png")
+    _shot(page, "21_unknown_route")
+    assert page.errors == []  # type: ignore[attr-defined]
+    page.context.close()
+
+    # The same route over HTTP: it never enters the never-seen area.
+    here = mobile_map["good"][0]["located"]
+    body = {"from": {"position": here}, "to": {"poi": poi["id"]}}
+    path = httpx.post(f"{base}/v1/maps/{m}/route", json=body, timeout=60).json()["path"]
+    line = LineString([(p[0], p[2]) for p in path])
+    assert line.intersection(unknown).length < 1e-6

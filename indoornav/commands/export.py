@@ -70,7 +70,8 @@ EXPORTS: list[Export] = [
     Export(
         "--floorplan",
         "F.geojson",
-        "the floor plan: boundary, obstacles (height_m), walkable, plan coordinates [x, z]",
+        "the floor plan: boundary, obstacles (height_m), walkable, unknown (never seen), "
+        "plan coordinates [x, z]",
         _write_nav("floorplan.geojson"),
     ),
     Export(

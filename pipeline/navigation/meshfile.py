@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 from shapely.geometry import MultiPolygon, Polygon, shape
+from shapely.ops import unary_union
 
 # The navigation artefacts inside a map bundle (paths relative to the bundle root).
 NAV_DIR = "nav"
@@ -127,7 +128,8 @@ def load_floorplan_geojson(
     data: dict | str | Path,
 ) -> tuple[Polygon, list[tuple[Polygon, float]], Polygon | MultiPolygon]:
     """(boundary, [(obstacle, height_m)], walkable) from a floor-plan GeoJSON (ours or the
-    scene generator's ground truth: both use `properties.kind`)."""
+    scene generator's ground truth: both use `properties.kind`). The never-seen area
+    (`unknown`) is read by `load_unknown`; other kinds are ignored."""
     if not isinstance(data, dict):
         data = json.loads(Path(data).read_text())
     boundary, walkable, obstacles = None, None, []
@@ -143,6 +145,25 @@ def load_floorplan_geojson(
     if boundary is None or walkable is None:
         raise NavMeshFormatError("floor plan GeoJSON needs a boundary and a walkable feature")
     return boundary, obstacles, walkable
+
+
+def load_unknown(data: dict | str | Path) -> Polygon | MultiPolygon:
+    """The part of the room no camera ever saw (`properties.kind == "unknown"`), from a
+    floor-plan GeoJSON; an empty Polygon when the plan has none (plans written before the
+    kind existed, or a room seen everywhere). It is not walkable: the walkable feature
+    already excludes it, so it only matters for drawing the plan."""
+    if not isinstance(data, dict):
+        data = json.loads(Path(data).read_text())
+    parts = []
+    for f in data.get("features", []):
+        if (f.get("properties") or {}).get("kind") != "unknown" or not f.get("geometry"):
+            continue
+        geom = shape(f["geometry"])
+        parts.extend(g for g in getattr(geom, "geoms", [geom]) if g.geom_type == "Polygon")
+    parts = [g for g in parts if not g.is_empty]
+    if len(parts) <= 1:
+        return parts[0] if parts else Polygon()
+    return unary_union(parts)  # one valid area, even from several overlapping features
 
 
 def save_navmesh(mesh: NavMesh, path: str | Path) -> Path:

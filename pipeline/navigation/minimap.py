@@ -1,6 +1,7 @@
 """Minimap: a top view (seen from +Y, x to the right, z downwards, as a person looking down
-at the floor sees it) with the floor plan, the obstacles, the route, the start with the
-user's heading and the destination, as PNG."""
+at the floor sees it) with the floor plan, the obstacles, the part of the room no camera saw
+(hatched, with a legend strip below the plan), the route, the start with the user's heading
+and the destination, as PNG."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import io
 import math
 
 import numpy as np
-from PIL import Image, ImageDraw
+from PIL import Image, ImageChops, ImageDraw, ImageFont
 
 FREE = (246, 246, 240)
 OUTSIDE = (205, 205, 210)
@@ -16,6 +17,13 @@ OBSTACLE = (120, 110, 100)
 ROUTE = (20, 110, 230)
 START = (30, 170, 60)
 GOAL = (220, 40, 40)
+# Never seen by a camera (not walkable): a mid grey-blue with darker diagonal hatching,
+# unlike the warm free floor, the brown obstacles and the light grey outside.
+UNKNOWN = (168, 182, 204)
+UNKNOWN_HATCH = (112, 128, 156)
+LEGEND_BG = (255, 255, 255)
+LEGEND_FONT_PX = 11
+LEGEND_SWATCH = 12
 
 
 def _rings(geom):
@@ -23,6 +31,53 @@ def _rings(geom):
         if g.is_empty:
             continue
         yield np.asarray(g.exterior.coords), [np.asarray(r.coords) for r in g.interiors]
+
+
+def _hatch(size: tuple[int, int], spacing: int = 8, width: int = 2) -> Image.Image:
+    """The unknown area's fill: UNKNOWN with UNKNOWN_HATCH diagonals (down to the right)."""
+    w, h = size
+    tile = Image.new("RGB", size, UNKNOWN)
+    d = ImageDraw.Draw(tile)
+    for k in range(-h, w + spacing, spacing):
+        d.line([(k, 0), (k + h, h)], fill=UNKNOWN_HATCH, width=width)
+    return tile
+
+
+def _legend_layout(labels: list[str], width: int) -> tuple[list[tuple[int, int]], int]:
+    """Where each legend entry goes ((x, y) of its swatch) in a strip `width` wide, wrapped
+    onto rows, and the strip's height."""
+    font = ImageFont.load_default(size=LEGEND_FONT_PX)
+    d = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    pos, x, y = [], 6, 5
+    for label in labels:
+        w = LEGEND_SWATCH + 4 + int(math.ceil(d.textlength(label, font=font))) + 12
+        if x > 6 and x + w > width:
+            x, y = 6, y + 18
+        pos.append((x, y))
+        x += w
+    return pos, y + 17
+
+
+def _draw_legend(img: Image.Image, top: int, entries: list[tuple[str, Image.Image]]) -> None:
+    d = ImageDraw.Draw(img)
+    font = ImageFont.load_default(size=LEGEND_FONT_PX)
+    pos, _ = _legend_layout([label for label, _ in entries], img.width)
+    d.rectangle([0, top, img.width, img.height], fill=LEGEND_BG)
+    d.line([(0, top), (img.width, top)], fill=(150, 150, 150))
+    sw = LEGEND_SWATCH
+    for (label, swatch), (x, y) in zip(entries, pos, strict=True):
+        img.paste(swatch, (x, top + y))
+        d.rectangle([x, top + y, x + sw - 1, top + y + sw - 1], outline=(60, 60, 60))
+        d.text((x + sw + 4, top + y - 1), label, fill=(30, 30, 30), font=font)
+
+
+def _legend_entries() -> list[tuple[str, Image.Image]]:
+    sw = (LEGEND_SWATCH, LEGEND_SWATCH)
+    return [
+        ("free floor", Image.new("RGB", sw, FREE)),
+        ("obstacle", Image.new("RGB", sw, OBSTACLE)),
+        ("unknown (never seen)", _hatch(sw, spacing=5, width=1)),
+    ]
 
 
 def render_minimap(
@@ -35,22 +90,42 @@ def render_minimap(
     px_per_m: float = 32.0,
     margin_m: float = 0.6,
     max_px: int = 1600,
+    unknown=None,
 ) -> bytes:
+    """`unknown`: the never-seen area (Polygon or MultiPolygon, may be empty or None),
+    drawn hatched in UNKNOWN / UNKNOWN_HATCH with a legend strip under the plan; without
+    it the picture is what it always was."""
     minx, minz, maxx, maxz = boundary.bounds
     scale = min(px_per_m, max_px / max(maxx - minx + 2 * margin_m, maxz - minz + 2 * margin_m))
     W = int(math.ceil((maxx - minx + 2 * margin_m) * scale))
     H = int(math.ceil((maxz - minz + 2 * margin_m) * scale))
+    has_unknown = unknown is not None and not unknown.is_empty
+    # The legend gets its own strip below the plan, so it never hides part of the room.
+    legend = _legend_entries() if has_unknown else []
+    legend_h = _legend_layout([label for label, _ in legend], W)[1] if legend else 0
 
     def px(xz) -> list[tuple[float, float]]:
         xz = np.asarray(xz, float).reshape(-1, 2)
         return [((x - minx + margin_m) * scale, (z - minz + margin_m) * scale) for x, z in xz]
 
-    img = Image.new("RGB", (W, H), OUTSIDE)
+    img = Image.new("RGB", (W, H + legend_h), OUTSIDE)
     d = ImageDraw.Draw(img)
     for ext, holes in _rings(walkable):
         d.polygon(px(ext), fill=FREE)
         for h in holes:
             d.polygon(px(h), fill=OUTSIDE)
+    if has_unknown:
+        # Through a mask, so that holes in the unknown area (seen islands) stay as they are;
+        # one per polygon, so that a polygon inside another's hole is not cut out by it.
+        mask = Image.new("L", (W, H), 0)
+        for ext, holes in _rings(unknown):
+            part = Image.new("L", (W, H), 0)
+            md = ImageDraw.Draw(part)
+            md.polygon(px(ext), fill=255)
+            for h in holes:
+                md.polygon(px(h), fill=0)
+            mask = ImageChops.lighter(mask, part)
+        img.paste(_hatch((W, H)), (0, 0), mask)
     for ob in obstacles:
         for ext, _ in _rings(ob):
             d.polygon(px(ext), fill=OBSTACLE)
@@ -104,6 +179,8 @@ def render_minimap(
         d.polygon(
             [(g0[0] - r * 0.7, g0[1] - 1.2 * r), (g0[0] + r * 0.7, g0[1] - 1.2 * r), g0], fill=GOAL
         )
+    if legend:
+        _draw_legend(img, H, legend)  # last: covers anything drawn past the plan's edge
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     return buf.getvalue()

@@ -30,6 +30,7 @@ from pipeline.navigation.meshfile import (
     VIEWS,
     load_floorplan_geojson,
     load_navmesh,
+    load_unknown,
     navmesh_obj,
 )
 from pipeline.navigation.minimap import render_minimap
@@ -85,6 +86,9 @@ class Navigation:
         self.router = router
         self._floorplan = floorplan
         self.boundary, obstacles, self.walkable = load_floorplan_geojson(floorplan)
+        # Never seen by a camera: drawn on the minimap, never routed through (the walkable
+        # area and so the mesh already leave it out). Empty for plans without it.
+        self.unknown = load_unknown(floorplan)
         self.obstacles = obstacles
         self.views = views
         self._pois = pois
@@ -217,4 +221,5 @@ class Navigation:
             None if nr is None else nr.plan,
             None if nr is None else nr.heading_deg,
             None if nr is None else nr.plan[1:-1],
+            unknown=self.unknown,
         )

@@ -22,7 +22,36 @@ function polygons(plan: FloorPlan, kind: string): Poly[] {
     if (f.geometry.type === "Polygon") out.push(f.geometry.coordinates as Poly);
     else if (f.geometry.type === "MultiPolygon") out.push(...(f.geometry.coordinates as Poly[]));
   }
-  return out;
+  // An empty geometry (a room seen everywhere has an empty "unknown") has no rings.
+  return out.filter((poly) => poly.length > 0 && poly[0].length > 0);
+}
+
+// Never seen by a camera (not walkable): grey-blue with darker diagonals, unlike the
+// free floor (off-white), obstacles (brown) and outside (light grey).
+const UNKNOWN_FILL = "#b4c0d2";
+const UNKNOWN_HATCH = "#6f7f9b";
+
+/** 8 CSS px tiles of diagonals over UNKNOWN_FILL, drawn at the device's resolution (a
+ * tile scaled up by the pattern would blur), repeated as a canvas pattern. */
+function unknownPattern(g: CanvasRenderingContext2D, dpr: number): CanvasPattern | string {
+  const n = Math.max(1, Math.round(8 * dpr));
+  const t = document.createElement("canvas");
+  t.width = t.height = n;
+  const h = t.getContext("2d");
+  if (!h) return UNKNOWN_FILL;
+  h.scale(n / 8, n / 8);
+  h.fillStyle = UNKNOWN_FILL;
+  h.fillRect(0, 0, 8, 8);
+  h.strokeStyle = UNKNOWN_HATCH; h.lineWidth = 1.5;
+  h.beginPath();
+  h.moveTo(0, 8); h.lineTo(8, 0);
+  h.moveTo(-2, 2); h.lineTo(2, -2);
+  h.moveTo(6, 10); h.lineTo(10, 6);
+  h.stroke();
+  const pat = g.createPattern(t, "repeat");
+  if (!pat) return UNKNOWN_FILL;
+  pat.setTransform(new DOMMatrix([8 / n, 0, 0, 8 / n, 0, 0])); // one tile pixel per device pixel
+  return pat;
 }
 
 export class Minimap {
@@ -44,7 +73,9 @@ export class Minimap {
     if (cssW === 0) return; // hidden: drawn when shown
     const { plan } = this.state;
     const pts: [number, number][] = [];
-    if (plan) for (const poly of [...polygons(plan, "boundary"), ...polygons(plan, "walkable")]) pts.push(...poly[0]);
+    if (plan) {
+      for (const kind of ["boundary", "walkable", "unknown"]) for (const poly of polygons(plan, kind)) pts.push(...poly[0]);
+    }
     const extra = [this.state.me?.position, ...(this.state.path ?? []), this.state.goal].filter(Boolean) as Vec3[];
     for (const p of extra) pts.push([p[0], p[2]]);
     if (pts.length === 0) {
@@ -64,10 +95,14 @@ export class Minimap {
     const cssH = Math.min(Math.round((zmax - zmin) * scale), Math.round(window.innerHeight * 0.45));
     const s = Math.min(scale, cssH / Math.max(zmax - zmin, 1e-6));
     const ox = (cssW - (xmax - xmin) * s) / 2, oz = (cssH - (zmax - zmin) * s) / 2;
+    // A plan with a never-seen area gets a key strip under it (with the 1 m bar), so that
+    // neither covers part of the room.
+    const unknown = plan ? polygons(plan, "unknown") : [];
+    const keyH = unknown.length ? 26 : 0;
     const dpr = window.devicePixelRatio || 1;
     c.width = Math.round(cssW * dpr);
-    c.height = Math.round(cssH * dpr);
-    c.style.height = `${cssH}px`;
+    c.height = Math.round((cssH + keyH) * dpr);
+    c.style.height = `${cssH + keyH}px`;
     const g = c.getContext("2d");
     if (!g) return;
     g.setTransform(dpr, 0, 0, dpr, 0, 0);
@@ -76,7 +111,7 @@ export class Minimap {
 
     g.fillStyle = "#d9dde3";
     g.fillRect(0, 0, cssW, cssH);
-    const fillPolys = (polys: Poly[], fill: string, stroke?: string, width = 1) => {
+    const fillPolys = (polys: Poly[], fill: string | CanvasPattern, stroke?: string, width = 1) => {
       for (const poly of polys) {
         g.beginPath();
         for (const ring of poly) {
@@ -93,6 +128,8 @@ export class Minimap {
       const boundary = polygons(plan, "boundary");
       fillPolys(boundary, "#8a837b");
       fillPolys(walk.length ? walk : boundary, "#fbfaf6");
+      // Before the obstacles: what was seen stays on top of what was not.
+      fillPolys(unknown, unknownPattern(g, dpr), "#56647d", 1);
       fillPolys(polygons(plan, "obstacle"), "#8a837b");
       for (const poly of boundary) {
         g.beginPath();
@@ -141,11 +178,32 @@ export class Minimap {
       g.closePath(); g.fill();
     }
     // A one-metre bar, so distances on the picture can be judged.
-    g.fillStyle = "rgba(255, 255, 255, 0.85)";
-    g.fillRect(4, 4, s + 40, 20);
-    g.strokeStyle = "#1b1f24"; g.lineWidth = 3;
-    g.beginPath(); g.moveTo(10, 14); g.lineTo(10 + s, 14); g.stroke();
-    g.fillStyle = "#1b1f24"; g.font = "12px system-ui, sans-serif"; g.fillText("1 m", 14 + s, 18);
-    c.dataset.drawn = [me ? "me" : "", path ? "path" : "", plan ? "plan" : ""].filter(Boolean).join(" ");
+    g.font = "12px system-ui, sans-serif";
+    if (!keyH) {
+      g.fillStyle = "rgba(255, 255, 255, 0.85)";
+      g.fillRect(4, 4, s + 40, 20);
+      g.strokeStyle = "#1b1f24"; g.lineWidth = 3;
+      g.beginPath(); g.moveTo(10, 14); g.lineTo(10 + s, 14); g.stroke();
+      g.fillStyle = "#1b1f24"; g.fillText("1 m", 14 + s, 18);
+    } else {
+      // The key: the 1 m bar, then what the hatching means (the one kind nobody would guess).
+      const y = cssH + keyH / 2;
+      g.fillStyle = "#ffffff";
+      g.fillRect(0, cssH, cssW, keyH);
+      g.strokeStyle = "#b8bec7"; g.lineWidth = 1;
+      g.beginPath(); g.moveTo(0, cssH + 0.5); g.lineTo(cssW, cssH + 0.5); g.stroke();
+      g.strokeStyle = "#1b1f24"; g.lineWidth = 3;
+      g.beginPath(); g.moveTo(10, y); g.lineTo(10 + s, y); g.stroke();
+      g.fillStyle = "#1b1f24"; g.fillText("1 m", 14 + s, y + 4);
+      const kx = 14 + s + g.measureText("1 m").width + 18;
+      g.fillStyle = unknownPattern(g, dpr);
+      g.fillRect(kx, y - 6, 12, 12);
+      g.strokeStyle = "#56647d"; g.lineWidth = 1; g.strokeRect(kx + 0.5, y - 5.5, 11, 11);
+      g.fillStyle = "#1b1f24"; g.fillText("unknown (never seen)", kx + 17, y + 4);
+    }
+    // Where plan coordinates land (CSS px = ox + (x - xmin) * s): for tests and tooling.
+    c.dataset.view = [ox, oz, s, xmin, zmin].map((v) => v.toFixed(4)).join(",");
+    c.dataset.drawn = [me ? "me" : "", path ? "path" : "", plan ? "plan" : "",
+      unknown.length ? "unknown" : ""].filter(Boolean).join(" ");
   }
 }
