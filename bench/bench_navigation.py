@@ -181,7 +181,13 @@ def main() -> int:
     ap.add_argument("--out-dir", default=str(ROOT / "bench/results/navigation"))
     ap.add_argument("--out", default=str(ROOT / "bench/results/navigation.json"))
     ap.add_argument("--pairs", type=int, default=1000, help="random route pairs for latency")
+    ap.add_argument("--seeds", default=None,
+                    help="many rooms instead of one scene: varied seeds, e.g. 1-10 (rendered and "
+                         "mapped by bench/navigation_scenes.py, reused when present)")  # fmt: skip
+    ap.add_argument("--tune", default="1-3", help="with --seeds: the seeds rules were tuned on")
     args = ap.parse_args()
+    if args.seeds:
+        return seeds_main(args)
     import pycolmap
 
     scene = Path(args.scene)
@@ -344,6 +350,64 @@ def main() -> int:
             f"  {k:10s}             {v['mean_shown']:.3f}        {v['share_half_shown']:.3f}          {v['share_none_shown']:.3f}        {v['choose_ms_p50']:.2f}"
         )
     print(f"\npictures in {out_dir}; results in {args.out}")
+    return 0
+
+
+def seeds_main(args) -> int:
+    """`--seeds`: the floor plan over many varied rooms (bench/navigation_seeds.py)."""
+    import navigation_scenes as scenes
+    import navigation_seeds as ns
+
+    seeds = scenes.parse_seeds(args.seeds)
+    tune = set(scenes.parse_seeds(args.tune)) if args.tune else set()
+    load = os.getloadavg()
+    rows = []
+    for seed in seeds:
+        scenes.ensure(seed)
+        row = ns.evaluate(scenes.scene_dir(seed), scenes.map_dir(seed))
+        row["seed"] = seed
+        row["split"] = "tune" if seed in tune else "report"
+        rows.append(row)
+        print(ns.table([row]).splitlines()[-1], flush=True)
+    report = [r for r in rows if r["split"] == "report"]
+    tuned = [r for r in rows if r["split"] == "tune"]
+    out_dir = Path(args.out_dir)
+    pictures = {}
+    for group, rs in (("report", report), ("tune", tuned)):
+        if rs:
+            w = ns.worst(rs)
+            pictures[group] = rel(ns.plan_picture(w, scenes.scene_dir(w["seed"]),
+                                                  out_dir / f"worst_{group}_{w['scene']}.png"))  # fmt: skip
+    result = {
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "load_average_start": [round(v, 2) for v in load],
+                    "load_average_end": [round(v, 2) for v in os.getloadavg()]},
+        "tuning_seeds": sorted(tune & set(seeds)),
+        "report_seeds": [r["seed"] for r in report],
+        "summary_report": ns.summary(report) if report else None,
+        "summary_tune": ns.summary(tuned) if tuned else None,
+        "pictures_worst": pictures,
+        "seeds": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
+    }  # fmt: skip
+    out = Path(args.out) if args.out != str(ROOT / "bench/results/navigation.json") else (
+        ROOT / "bench/results/navigation_seeds.json")  # fmt: skip
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    print("\nper seed")
+    print(ns.table(rows))
+    for name, summ in (("report seeds (never looked at while tuning)", result["summary_report"]),
+                       ("tuning seeds", result["summary_tune"])):  # fmt: skip
+        if summ:
+            print(f"\n{name}: worst seed {summ['worst_seed']}")
+            print(
+                f"  walkable IoU mean {summ['walkable_iou']['mean']} min {summ['walkable_iou']['min']};"
+                f" precision min {summ['walkable_precision']['min']}; obstacle IoU mean"
+                f" {summ['obstacle_iou']['mean']} min {summ['obstacle_iou']['min']}"
+            )
+            print(f"  coverage min {summ['coverage_min']}; crossing {summ['crossing']}; worst route"
+                  f" {summ['max_ratio']}; mean route (worst seed) {summ['mean_ratio']['max']};"
+                  f" route p99 {summ['route_p99_ms']} ms")  # fmt: skip
+    print(f"\nload average {load[0]:.2f} at the start; pictures {pictures}; results in {rel(out)}")
     return 0
 
 

@@ -36,10 +36,12 @@ def test_floorplan_from_reconstruction(nav_rec_bundle, small_scene):
         small_scene / "ground_truth" / "floorplan.geojson"
     )
     inter = nav.walkable.intersection(walk).area
-    # Measured 0.968 / 0.985 on this cloud; the acceptance figures (full scene, the mapping
-    # step's map) are in bench/bench_navigation.py.
-    assert inter / nav.walkable.union(walk).area >= 0.88
-    assert inter / nav.walkable.area >= 0.93
+    # Measured 0.877 / 0.989 on this cloud (0.968 / 0.985 before free-space carving): the
+    # single loop of this scene never looks across its south-east corner, and that 6 m^2
+    # is now `unknown`, not walkable. The acceptance figures (many rooms, the mapping
+    # step's maps) are in bench/bench_navigation.py --seeds.
+    assert inter / nav.walkable.union(walk).area >= 0.85
+    assert inter / nav.walkable.area >= 0.95
     # Every true obstacle is found (a photo map samples some sparsely: the desk's plain
     # sides, a table top), most of them to at least 60% of their footprint.
     ours = nav.boundary.difference(nav.walkable)
@@ -109,7 +111,12 @@ def test_cli_route_and_export(loc_small_bundle, small_scene, tmp_path):
     assert res.returncode == 0, res.stderr
     gj = json.loads((tmp_path / "f.geojson").read_text())
     kinds = {f["properties"]["kind"] for f in gj["features"]}
-    assert kinds == {"boundary", "obstacle", "walkable"}
+    # `unknown` (never seen by a camera) appears where the map's rays left a part unseen.
+    assert (
+        {"boundary", "obstacle", "walkable"}
+        <= kinds
+        <= {"boundary", "obstacle", "walkable", "unknown"}
+    )
     assert (tmp_path / "m.obj").read_text().count("\nf ") > 10
     # Bad input: a clear message and a non-zero exit code.
     res = subprocess.run(

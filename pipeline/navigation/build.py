@@ -25,6 +25,7 @@ import numpy as np
 from pipeline.navigation.floorplan import (
     FloorplanError,
     FloorplanParams,
+    Rays,
     build_floorplan,
     obstacles_obj,
     write_geojson,
@@ -46,6 +47,30 @@ from pipeline.navigation.pois import save_pois
 from pipeline.navigation.views import Views, views_from_reconstruction
 
 
+@dataclass
+class Observations:
+    """Every map point with the rays that saw it (for free-space carving): points (N, 3),
+    reprojection error (px), track length and widest triangulation angle (deg) per point;
+    camera centres (M, 3); one row per observation in `obs_point` / `obs_cam`."""
+
+    points: np.ndarray
+    error_px: np.ndarray
+    track: np.ndarray
+    angle_deg: np.ndarray
+    cameras: np.ndarray
+    obs_point: np.ndarray
+    obs_cam: np.ndarray
+
+    def subset(self, mask: np.ndarray) -> Observations:
+        """The points in `mask` and their observations (cameras unchanged)."""
+        remap = np.full(len(self.points), -1, np.int64)
+        remap[mask] = np.arange(int(mask.sum()))
+        keep = mask[self.obs_point]
+        return Observations(self.points[mask], self.error_px[mask], self.track[mask],
+                            self.angle_deg[mask], self.cameras, remap[self.obs_point[keep]],
+                            self.obs_cam[keep])  # fmt: skip
+
+
 @dataclass(frozen=True)
 class NavigationParams:
     floorplan: FloorplanParams = field(default_factory=FloorplanParams)
@@ -61,6 +86,44 @@ class NavigationParams:
     min_track_length: int = 3
     max_reprojection_error_px: float = 1.0
     min_triangulation_deg: float = 5.0
+
+    def precise_mask(self, obs: Observations) -> np.ndarray:
+        """The points of `obs` precise enough to shape obstacles by themselves."""
+        return (
+            (obs.track >= self.min_track_length)
+            & (obs.error_px <= self.max_reprojection_error_px)
+            & (obs.angle_deg >= self.min_triangulation_deg)
+        )
+
+
+def observations_from_reconstruction(rec, min_track_length: int = 2) -> Observations:
+    """All points seen by `min_track_length` registered photos, with their rays."""
+    ids = [iid for iid, im in rec.images.items() if im.has_pose]
+    cam_index = {iid: k for k, iid in enumerate(ids)}
+    centers = np.array([rec.images[i].projection_center() for i in ids]).reshape(-1, 3)
+    pts, err, track, ang, op, oc = [], [], [], [], [], []
+    for pt in rec.points3D.values():
+        cams = [cam_index[e.image_id] for e in pt.track.elements if e.image_id in cam_index]
+        if len(cams) < min_track_length:
+            continue
+        u = pt.xyz - centers[cams]
+        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
+        k = len(pts)
+        pts.append(pt.xyz)
+        err.append(pt.error)
+        track.append(len(cams))
+        ang.append(float(np.degrees(np.arccos(np.clip((u @ u.T).min(), -1.0, 1.0)))))
+        op.extend([k] * len(cams))
+        oc.extend(cams)
+    return Observations(
+        np.array(pts, float).reshape(-1, 3),
+        np.array(err, float),
+        np.array(track, np.int64),
+        np.array(ang, float),
+        centers,
+        np.array(op, np.int64),
+        np.array(oc, np.int64),
+    )
 
 
 def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = False):
@@ -100,6 +163,7 @@ def build_navigation(
     camera_centers: np.ndarray | None = None,
     views: Views | None = None,
     view_dirs: np.ndarray | None = None,
+    observations: Observations | None = None,
     pois: list[dict] | None = None,
     params: NavigationParams | None = None,
     force: bool = True,
@@ -123,30 +187,37 @@ def build_navigation(
     stats_path = src / "stats.json"
     # Heights, gaps and the agent radius are in metres: a map without scale (built without
     # GCPs) gets no navigation rather than a wrong one.
+    given = points is not None or observations is not None
     if (
-        points is None
+        not given
         and stats_path.is_file()
         and not json.loads(stats_path.read_text()).get("metric", False)
     ):
         return {"available": False, "reason": "the map is not metric (no GCPs)"}
-    if points is None:
+    if not given:
         import pycolmap
 
         model = src / "model"
         if not model.is_dir():
             raise FloorplanError(f"{src} has no model/ and no cloud was given")
         rec = pycolmap.Reconstruction(str(model))
-        points, cams, view_dirs = cloud_from_reconstruction(rec, p, with_view_dirs=True)
-        if camera_centers is None:
-            camera_centers = cams
+        observations = observations_from_reconstruction(rec)
         if views is None:
             views = views_from_reconstruction(rec)
         timings["load_model"] = time.perf_counter() - t0
+    if observations is not None:
+        # Every point with its rays: free space is carved, imprecise points count where
+        # the rays confirm them (FloorplanParams.evidence_max_error_px).
+        points, camera_centers = observations.points, observations.cameras
     if camera_centers is None:
         raise FloorplanError("camera positions are needed with a given cloud")
 
     t = time.perf_counter()
-    fp = build_floorplan(points, camera_centers, p.floorplan, view_dirs=view_dirs)
+    if observations is not None:
+        fp = build_floorplan(points, camera_centers, p.floorplan,
+                             rays=Rays.of(observations), precise=p.precise_mask(observations))  # fmt: skip
+    else:
+        fp = build_floorplan(points, camera_centers, p.floorplan, view_dirs=view_dirs)
     timings["floorplan"] = time.perf_counter() - t
     write_geojson(fp, root / FLOORPLAN)
     (root / OBSTACLES_OBJ).write_text(

@@ -1,17 +1,26 @@
 """Floor plan from a metric point cloud (build side).
 
-Steps, each with its parameter in `FloorplanParams`:
-1. Drop outliers (open3d statistical outlier removal).
-2. Drop floor points (below a height threshold, and below and around every camera, since a
-   photographer stood in free space) and ceiling points (a dense layer above the cameras).
-3. Infer the room outline from the wall points and the cameras (concave hull).
-4. Cluster the remaining points in plan with a gap of about 0.5 m (scipy k-d tree on a
-   plan grid, connected components) and keep clusters of at least `min_points` points.
-5. Outline each cluster with shapely's concave hull; furniture (a low cluster) with its
-   convex hull, or its rectangle when two sides of a box are seen. A table top sampled by
-   a few points at one height (a horizontal surface) is an obstacle too.
-6. Walkable area = room minus obstacles; the whole thing is written as GeoJSON (plan
-   coordinates `[x, z]`) and extruded into an OBJ mesh.
+`build_floorplan` runs these stages, each a function of its own with its parameters in
+`FloorplanParams` (metres unless a name says otherwise):
+1. `select_cameras`: cameras with wrong registrations (far outside the cloud) go.
+2. `clean_cloud`: isolated points and points far from every camera go.
+3. `floor_and_ceiling`: the floor layer's height and the ceiling layer, if any.
+4. `room_outline`: the outline from the wall points and the cameras (concave hull).
+5. `free_space` (when the map's rays are given): every observation's ray, camera centre
+   to point, is carved into a voxel grid (`occupancy.py`, log-odds as in OctoMap); a point
+   whose voxel the rays cross more than points fill is a stray, one that nothing crossed
+   is evidence, however imprecise its triangulation.
+6. `obstacle_points`: the points that can shape obstacles (not floor, ceiling, wall band,
+   the space below a camera, nor sparse specks).
+7. `cluster_obstacles`: clusters in plan, outlined (furniture by its convex hull or the
+   rectangle of a box seen from two sides), faces seen from one side extruded, table tops
+   sampled by a few points at one height added (`_add_surfaces`).
+8. `unknown_area` (with rays): the part of the room that no ray crossed and no camera
+   stood on: not walkable, and written as its own kind.
+9. `walkable_area`: the room minus obstacles and unknown, without slivers, in the pieces a
+   photographer can reach.
+The whole thing is written as GeoJSON (plan coordinates `[x, z]`) and extruded into an
+OBJ mesh.
 
 World frame (DESIGN.md): metres, +Y up, floor at y = 0, plan coordinates (x, z).
 """
@@ -29,6 +38,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from shapely.geometry import MultiPolygon, Polygon, mapping
+
+from pipeline.navigation.occupancy import OccupancyGrid, OccupancyParams, carve, view_sectors
 
 GEOJSON_SCHEMA = "indoornav-floorplan/1"
 
@@ -158,6 +169,99 @@ class FloorplanParams:
     sliver_m: float = 0.1
     # Outlines are simplified with this tolerance (m) to keep the mesh small.
     simplify_m: float = 0.04
+    # --- constants of the stages above, with their units ---
+    # Ceiling search: the layer lies at least this far above the highest camera (m), in
+    # bins of `ceiling_bin_m`, and holds at least `ceiling_min_share` of the points
+    # (and `ceiling_min_points`); more than `ceiling_above_share` of its count lying
+    # `ceiling_above_m` above it makes it a shelf top, not the ceiling.
+    ceiling_above_camera_m: float = 0.3
+    ceiling_bin_m: float = 0.05
+    ceiling_min_share: float = 0.02
+    ceiling_min_points: int = 50
+    ceiling_above_m: float = 0.15
+    ceiling_above_share: float = 0.1
+    # Floor search: bins (m); the peak needs `floor_peak_ratio` x the median bin and
+    # `floor_min_share` of the points.
+    floor_bin_m: float = 0.02
+    floor_peak_ratio: float = 3.0
+    floor_min_share: float = 0.02
+    # Room outline input: a plan cell counts with 2+ points or 2+ cells within this (m).
+    room_cell_neighbour_m: float = 0.3
+    # Room outline: gaps between the hull and its rectangle smaller than this are ignored
+    # (m^2); wall support is sampled every `room_support_step_m` and counts within
+    # `room_support_m` of a cell (m).
+    room_gap_min_m2: float = 0.25
+    room_support_step_m: float = 0.1
+    room_support_m: float = 0.2
+    # Smallest room (m^2): a smaller outline means the map is not metric.
+    min_room_m2: float = 1.0
+    # A cluster is dense when the median distance to its `trim_dense`-th neighbour is at
+    # most this (m).
+    trim_dense_m: float = 0.2
+    # Box sides: sampled every `box_side_step_m`, lined where a point is within
+    # `box_side_m` (m).
+    box_side_step_m: float = 0.05
+    box_side_m: float = 0.06
+    # A face is extruded only when the cameras agree on its side: the mean of their unit
+    # directions is at least `view_agree` long, and it is seen at least `thin_facing`
+    # squarely (|cos| between the face normal and that direction).
+    view_agree: float = 0.5
+    thin_facing: float = 0.3
+    # Surfaces smaller than this are dropped (m^2).
+    surface_min_m2: float = 0.05
+    # Walkable pieces without a camera on them are kept only when larger than this (m^2).
+    reach_min_m2: float = 2.0
+    # --- free space (stage 5, with the map's rays) ---
+    occupancy: OccupancyParams = field(default_factory=OccupancyParams)
+    # Rays are carved from points seen by at least this many photos within this error
+    # (px): a wrong point's ray would carve through real things.
+    ray_min_track: int = 3
+    ray_max_error_px: float = 2.0
+    # Points within this error (px) whose voxel the rays confirm count as evidence too:
+    # table tops are seen at grazing angles and triangulated imprecisely.
+    evidence_max_error_px: float = 4.0
+    imprecise_surfaces_only: bool = True
+    # Unknown: cells no ray crossed below `unknown_below_m` and farther than
+    # `unknown_camera_m` from every camera; pieces smaller than `unknown_min_m2` (after an
+    # opening by `unknown_open_m`) are left to the rest of the plan.
+    unknown_below_m: float = 2.0
+    # ... nor looked across by a camera: its azimuth sectors of `view_sector_deg`, each
+    # to the farthest point it saw there, empty ones from their neighbours within
+    # `view_fill_sectors` sectors (the floor before a bare wall was looked at).
+    view_sector_deg: float = 2.0
+    view_fill_sectors: int = 5
+    # Solid shadows (stage 7b): a solid thing standing on the floor stops every ray below
+    # its top, while rays pass beside it low and over it high. For heights T from
+    # `shadow_min_m` to `shadow_max_m` (every `shadow_step_m`), the cells no ray crossed
+    # below T (opened by `shadow_open_cells` cells) form candidate footprints of
+    # `shadow_min_m2`..`shadow_max_m2`; one is a solid when, in a ring
+    # `shadow_ring_m` around it, at least `shadow_low_share` of the cells were crossed
+    # `shadow_drop_m` lower (the rays went around it), it holds at least
+    # `shadow_min_points` map points below T in voxels the rays left occupied
+    # (within `shadow_support_m` of it: points on its faces lie on its edge) (a gap in coverage holds none), and it lies
+    # `shadow_wall_m` from the walls or fills `shadow_fill` of its rectangle (near a
+    # wall, where rays seldom go low, an unseen wedge is no cabinet).
+    shadow_min_m: float = 0.4
+    shadow_max_m: float = 1.8
+    shadow_step_m: float = 0.1
+    shadow_open_cells: int = 2
+    shadow_min_m2: float = 0.1
+    shadow_max_m2: float = 6.0
+    shadow_ring_m: tuple[float, float] = (0.15, 0.35)
+    shadow_drop_m: float = 0.2
+    shadow_low_share: float = 0.6
+    shadow_min_points: int = 3
+    shadow_support_m: float = 0.1
+    shadow_wall_m: float = 0.5
+    shadow_fill: float = 0.75
+    # With the rays, the room is its outline's minimum rotated rectangle: a wall hidden
+    # behind wall cases or cabinets has no points, so the outline follows their fronts;
+    # what of the rectangle no ray crossed (behind them, or beyond the walls of an
+    # L-shaped room) is unknown, not walkable.
+    room_rectangle: bool = False
+    unknown_camera_m: float = 0.3
+    unknown_min_m2: float = 0.25
+    unknown_open_m: float = 0.1
 
 
 @dataclass
@@ -176,6 +280,8 @@ class Floorplan:
     walkable: Polygon | MultiPolygon
     params: FloorplanParams = field(default_factory=FloorplanParams)
     stats: dict = field(default_factory=dict)
+    # The part of the room no camera saw (not walkable); empty without the map's rays.
+    unknown: Polygon | MultiPolygon = field(default_factory=Polygon)
 
     def to_geojson(self) -> dict:
         feats = [
@@ -205,6 +311,14 @@ class Floorplan:
                 "geometry": mapping(self.walkable),
             }
         )
+        if not self.unknown.is_empty:
+            feats.append(
+                {
+                    "type": "Feature",
+                    "properties": {"kind": "unknown", "area_m2": round(self.unknown.area, 3)},
+                    "geometry": mapping(self.unknown),
+                }
+            )
         return {
             "type": "FeatureCollection",
             "properties": {"schema": GEOJSON_SCHEMA, "params": asdict(self.params), **self.stats},
@@ -252,21 +366,21 @@ def _estimate_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams) -> f
     The ceiling is the densest 5 cm height bin above the highest camera (plus 0.3 m) that
     holds at least 2% of the points and has few points above it; without such a bin the
     cloud simply has no ceiling."""
-    lo = float(cam_y.max()) + 0.3
+    lo = float(cam_y.max()) + p.ceiling_above_camera_m
     above = y[y > lo]
-    if len(above) < 0.02 * len(y) or len(above) < 50:
+    if len(above) < p.ceiling_min_share * len(y) or len(above) < p.ceiling_min_points:
         return float("inf")
-    bins = np.arange(lo, float(above.max()) + 0.1, 0.05)
+    bins = np.arange(lo, float(above.max()) + 2 * p.ceiling_bin_m, p.ceiling_bin_m)
     if len(bins) < 2:
         return float("inf")
     hist, edges = np.histogram(above, bins=bins)
     k = int(np.argmax(hist))
-    if hist[k] < 0.02 * len(y):
+    if hist[k] < p.ceiling_min_share * len(y):
         return float("inf")
     # A ceiling is the top of the room: a dense layer with more points well above it is
     # the top of the shelves or of the wall posters (a cloud whose photos hardly look up:
     # the small scene's walk put its "ceiling" at 2.12 m of 3 m and removed a pillar).
-    if (above > edges[k + 1] + 0.15).sum() > 0.1 * hist[k]:
+    if (above > edges[k + 1] + p.ceiling_above_m).sum() > p.ceiling_above_share * hist[k]:
         return float("inf")
     return float(edges[k])
 
@@ -290,7 +404,7 @@ def _extrude_thin(obstacles: list, room: Polygon, p: FloorplanParams) -> int:
             continue
         normal = np.array([-long_[1], long_[0]]) / np.linalg.norm(long_)
         facing = float(np.dot(o.view_dir, normal))
-        if abs(facing) < 0.3:  # seen edge-on: no side to extend to
+        if abs(facing) < p.thin_facing:  # seen edge-on: no side to extend to
             continue
         away = normal * np.sign(facing)
         slab = shapely.convex_hull(shapely.multipoints(np.vstack([c, c + away * p.thin_depth_m])))
@@ -327,7 +441,7 @@ def _horizontal_surfaces(xz: np.ndarray, y: np.ndarray, p: FloorplanParams) -> l
             for c in np.flatnonzero(np.bincount(label, minlength=n_comp) >= p.surface_min_points):
                 members = pts[idx[label == c]]
                 hull = shapely.convex_hull(shapely.multipoints(members))
-                if not isinstance(hull, Polygon) or hull.area < 0.05:
+                if not isinstance(hull, Polygon) or hull.area < p.surface_min_m2:
                     continue
                 rect = np.asarray(hull.minimum_rotated_rectangle.exterior.coords)
                 if np.linalg.norm(np.diff(rect, axis=0), axis=1).max() > p.surface_max_extent_m:
@@ -387,8 +501,9 @@ def _is_box(hull, members: np.ndarray, p: FloorplanParams) -> bool:
         length = float(np.linalg.norm(b - a))
         if length < 1e-6:
             return False
-        samples = a + np.outer(np.arange(0.025, length, 0.05) / length, b - a)
-        cover.append(float((tree.query(samples)[0] <= 0.06).mean()))
+        step = p.box_side_step_m
+        samples = a + np.outer(np.arange(step / 2, length, step) / length, b - a)
+        cover.append(float((tree.query(samples)[0] <= p.box_side_m).mean()))
     return any(
         min(cover[k], cover[(k + 1) % len(cover)]) >= p.box_side_cover for k in range(len(cover))
     )
@@ -427,15 +542,17 @@ def _room_outline(cells: np.ndarray, p: FloorplanParams) -> Polygon:
     tree = cKDTree(cells)
     room = hull
     for piece in getattr(gaps, "geoms", [gaps]):
-        if piece.is_empty or piece.area < 0.25:
+        if piece.is_empty or piece.area < p.room_gap_min_m2:
             continue
-        inner = piece.boundary.difference(rect.exterior.buffer(0.05))
+        inner = piece.boundary.difference(rect.exterior.buffer(p.room_support_step_m / 2))
         if inner.is_empty or inner.length <= 0:
             continue
         samples = shapely.get_coordinates(
-            shapely.line_interpolate_point(inner, np.arange(0.0, inner.length, 0.1))
+            shapely.line_interpolate_point(
+                inner, np.arange(0.0, inner.length, p.room_support_step_m)
+            )
         )
-        supported = tree.query_ball_point(samples, 0.2, return_length=True) > 0
+        supported = tree.query_ball_point(samples, p.room_support_m, return_length=True) > 0
         if supported.mean() < p.room_wall_support:
             room = room.union(piece)
     room = _largest(_as_polygon(room))
@@ -451,14 +568,14 @@ def _estimate_floor(y: np.ndarray, p: FloorplanParams) -> float:
     if len(near) < max(50, 0.01 * len(y)):
         return 0.0
     hist, edges = np.histogram(
-        near, bins=np.arange(-p.floor_search_m, p.floor_search_m + 1e-9, 0.02)
+        near, bins=np.arange(-p.floor_search_m, p.floor_search_m + 1e-9, p.floor_bin_m)
     )
     k = int(np.argmax(hist))
     # A floor layer is a clear peak holding a fair share of the cloud; a photo map of
     # plain floor tiles has next to no floor points, and then y = 0 stands.
-    if hist[k] < 3 * np.median(hist) or hist[k] < 0.02 * len(y):
+    if hist[k] < p.floor_peak_ratio * np.median(hist) or hist[k] < p.floor_min_share * len(y):
         return 0.0
-    sel = near[(near >= edges[k] - 0.02) & (near < edges[k + 1] + 0.02)]
+    sel = near[(near >= edges[k] - p.floor_bin_m) & (near < edges[k + 1] + p.floor_bin_m)]
     return float(np.median(sel))
 
 
@@ -484,15 +601,388 @@ def _grid_cells(xz: np.ndarray, grid: float) -> tuple[np.ndarray, np.ndarray, np
     return (uniq + 0.5) * grid, inverse.ravel(), counts
 
 
+@dataclass
+class Rays:
+    """The map's observations: for each point its reprojection error (px) and track
+    length, and one row per observation (`obs_point`, `obs_cam`: indices into the points
+    and the cameras given to `build_floorplan`)."""
+
+    error_px: np.ndarray
+    track: np.ndarray
+    obs_point: np.ndarray
+    obs_cam: np.ndarray
+
+    @classmethod
+    def of(cls, obs) -> Rays:
+        """From a `build.Observations` (or anything with the same fields)."""
+        return cls(obs.error_px, obs.track, obs.obs_point, obs.obs_cam)
+
+    def view_dirs(self, points: np.ndarray, cams: np.ndarray) -> np.ndarray:
+        """Each point's mean plan direction from its cameras (N, 2; unit or zero)."""
+        u = points[self.obs_point][:, [0, 2]] - cams[self.obs_cam][:, [0, 2]]
+        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
+        out = np.zeros((len(points), 2))
+        np.add.at(out, self.obs_point, u)
+        n = np.bincount(self.obs_point, minlength=len(points))[:, None]
+        out = out / np.maximum(n, 1)
+        return out / (np.linalg.norm(out, axis=1, keepdims=True) + 1e-12)
+
+
+# ---- stages ------------------------------------------------------------------------------
+
+
+def select_cameras(points: np.ndarray, cams: np.ndarray, p: FloorplanParams) -> np.ndarray:
+    """Stage 1: mask of the cameras within `camera_margin_m` of the cloud's 1-99
+    percentile box. A photo registered with a wrong pose (a structure-less fallback can
+    place one kilometres away) is no photographer."""
+    lo, hi = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
+    return np.all((cams >= lo - p.camera_margin_m) & (cams <= hi + p.camera_margin_m), axis=1)
+
+
+def clean_cloud(points: np.ndarray, cams: np.ndarray, p: FloorplanParams):
+    """Stage 2: (inlier mask, far mask). Isolated points (`_remove_outliers`) and points
+    farther than `max_view_m` in plan from every camera (wrong matches: some land
+    hundreds of metres away, in groups the neighbour test keeps) are out."""
+    keep = _remove_outliers(points, p)
+    far = cKDTree(cams[:, [0, 2]]).query(points[:, [0, 2]])[0] > p.max_view_m
+    return keep & ~far, far
+
+
+def floor_and_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams):
+    """Stage 3: (floor height, ceiling height above the floor or +inf) from the heights of
+    the inliers and of the cameras. Geo-referencing puts the floor near y = 0, but a few
+    centimetres off would turn the whole floor into obstacles."""
+    floor_y = _estimate_floor(y, p)
+    return floor_y, _estimate_ceiling(y - floor_y, cam_y - floor_y, p)
+
+
+def room_outline(xz: np.ndarray, cam_xz: np.ndarray, p: FloorplanParams) -> Polygon:
+    """Stage 4: the room outline from every inlier (floor and ceiling too: they reach the
+    walls where a plain wall has no features) and the cameras. Walls bound that set, so a
+    tight concave hull follows them. Cells with a single point and no neighbour are
+    stray points outside the room."""
+    cells, _, counts = _grid_cells(xz, p.room_grid_m)
+    near = cKDTree(cells).query_ball_point(cells, p.room_cell_neighbour_m, return_length=True)
+    room = _room_outline(np.vstack([cells[(counts >= 2) | (near >= 2)], cam_xz]), p)
+    if room.is_empty or room.area < p.min_room_m2:
+        raise FloorplanError(
+            f"room outline is empty or smaller than {p.min_room_m2} m^2: is the map metric?"
+        )
+    return room
+
+
+def free_space(
+    points: np.ndarray, cams: np.ndarray, rays: Rays, room: Polygon, p: FloorplanParams
+) -> tuple[OccupancyGrid, np.ndarray]:
+    """Stage 5: (the carved grid, mask of the points it confirms). Heights are above the
+    floor. Rays come from points seen `ray_min_track` times within `ray_max_error_px`
+    that lie in the room (a point behind a wall is a wrong match, and its ray would carve
+    through real things); hits are every point within `evidence_max_error_px` in the
+    room. A point is confirmed when its voxel is occupied: hits outweigh passes."""
+    xz = points[:, [0, 2]]
+    in_room = shapely.contains_xy(room.buffer(p.wall_band_m), xz[:, 0], xz[:, 1])
+    in_room &= points[:, 1] > -p.floor_height_m
+    good = in_room & (rays.track >= p.ray_min_track) & (rays.error_px <= p.ray_max_error_px)
+    loose = in_room & (rays.error_px <= p.evidence_max_error_px)
+    index = np.cumsum(loose) - 1  # point -> row among the loose points
+    sel = good[rays.obs_point] & np.isfinite(cams[rays.obs_cam]).all(axis=1)
+    grid = carve(
+        points[loose],
+        cams,
+        index[rays.obs_point[sel]],
+        rays.obs_cam[sel],
+        p.occupancy,
+        bounds=room.buffer(p.occupancy.cell_m * 2).bounds,
+    )
+    confirmed = np.zeros(len(points), bool)
+    occ = grid.occupied()
+    ij = grid.cell_of(xz)
+    band = np.floor((points[:, 1] - p.occupancy.min_height_m) / p.occupancy.band_m).astype(int)
+    nx, nz, nb = grid.shape
+    ok = loose & (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < nz)
+    ok &= (band >= 0) & (band < nb)
+    confirmed[ok] = occ[ij[ok, 0], ij[ok, 1], band[ok]]
+    # Above the grid (higher than a person sweeps) nothing is carved: keep what the
+    # other stages allow.
+    confirmed |= loose & (band >= nb)
+    return grid, confirmed
+
+
+def obstacle_points(
+    xz: np.ndarray,
+    y: np.ndarray,
+    among: np.ndarray,
+    cam_xz: np.ndarray,
+    room: Polygon,
+    ceiling: float,
+    p: FloorplanParams,
+) -> tuple[np.ndarray, Polygon, dict]:
+    """Stage 6: (mask of the points, of those in `among`, that may shape obstacles; the
+    room moved in to the wall surface; counts). Floor points (below `floor_height_m`, and below
+    `camera_floor_height_m` within `camera_clear_radius_m` of a camera: the
+    photographer stood there), ceiling points, points above `max_obstacle_height_m`, wall
+    points (within `wall_band_m` of the outline) and sparse ones (fewer than
+    `min_neighbors` others within `density_radius_m` in plan) cannot."""
+    floor = y < p.floor_height_m
+    not_ceiling = y < ceiling - p.ceiling_margin_m
+    near_cam = np.zeros(len(xz), bool)
+    if len(xz):
+        for idx in cKDTree(xz).query_ball_point(cam_xz, p.camera_clear_radius_m):
+            near_cam[idx] = True
+    near_cam &= y < p.camera_floor_height_m
+    cand = among & not_ceiling & ~floor & ~near_cam & (y < p.max_obstacle_height_m)
+    stats = {
+        "floor_removed": int((among & (floor | near_cam)).sum()),
+        "ceiling_removed": int((among & ~not_ceiling).sum()),
+    }
+    # Wall points define the room, not obstacles. The hull runs along the outermost wall
+    # samples; the wall surface is where they are dense, so the outline moves in by the
+    # median depth of the wall band.
+    dist_to_ring = np.full(len(xz), np.inf)
+    dist_to_ring[cand] = shapely.distance(room.exterior, shapely.points(xz[cand]))
+    wall = cand & (dist_to_ring <= p.wall_band_m)
+    cand &= ~wall
+    stats["wall_points"] = int(wall.sum())
+    wall_depth = float(np.median(dist_to_ring[wall])) if wall.any() else 0.0
+    room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
+    stats["wall_inset_m"] = round(wall_depth, 3)
+    idx = np.flatnonzero(cand)
+    if len(idx):
+        dense = _kth_neighbor_distance(cKDTree(xz[idx]), xz[idx], p.min_neighbors)
+        sparse = idx[dense > p.density_radius_m]
+        cand[sparse] = False
+        stats["sparse_removed"] = int(len(sparse))
+    return cand, room, stats
+
+
+def cluster_obstacles(
+    cxz: np.ndarray, cy: np.ndarray, cvd: np.ndarray | None, room: Polygon, p: FloorplanParams
+) -> list[Obstacle]:
+    """Stage 7: obstacles from the candidate points (plan xz, height above the floor,
+    plan view direction or None): clusters with a gap of `cluster_gap_m` between
+    `grid_m` cells, of at least `min_points` points, each outlined (`_outline`)."""
+    obstacles: list[Obstacle] = []
+    if len(cxz) < p.min_points:
+        return obstacles
+    centres, inverse, _ = _grid_cells(cxz, p.grid_m)
+    # Cells, not points, are linked: a gap of `cluster_gap_m` between cell centres.
+    pairs = cKDTree(centres).query_pairs(p.cluster_gap_m, output_type="ndarray")
+    n = len(centres)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    n_comp, label = connected_components(graph, directed=False)
+    point_label = label[inverse]
+    pts_per = np.bincount(point_label, minlength=n_comp)
+    for c in np.flatnonzero(pts_per >= p.min_points):
+        sel = point_label == c
+        poly = _outline(cxz[sel], cy[sel], room, p)
+        if poly.is_empty or poly.area < 1e-3:
+            continue
+        h = float(np.percentile(cy[sel], 95))
+        vd = None
+        if cvd is not None:
+            m = cvd[sel].mean(axis=0)
+            if np.linalg.norm(m) > p.view_agree:  # the cameras agree on a side
+                vd = tuple(float(v) for v in m / np.linalg.norm(m))
+        for part in getattr(poly, "geoms", [poly]):
+            obstacles.append(Obstacle(part, h, int(pts_per[c]), vd))
+    return obstacles
+
+
+def _outline(members: np.ndarray, heights: np.ndarray, room: Polygon, p: FloorplanParams):
+    """The outline of one cluster of points (plan xz, heights above the floor)."""
+    # A stray point (a wrong match) joined to a dense cluster would stretch its hull into
+    # the aisle: in a dense cluster, points with fewer than `trim_min` others within
+    # `trim_radius_m` go. A sparse cluster (a table top) keeps all.
+    tree = cKDTree(members)
+    if np.median(_kth_neighbor_distance(tree, members, p.trim_dense - 1)) <= p.trim_dense_m:
+        members = members[_kth_neighbor_distance(tree, members, p.trim_min) <= p.trim_radius_m]
+    cell_pts, _, _ = _grid_cells(members, p.grid_m)
+    hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
+    pad = p.grid_m / 2  # half a cell: cells are centres of grid_m squares
+    if float(np.percentile(heights, 95)) <= p.low_hull_m:
+        # Furniture: the points themselves, not their cells: a convex hull needs no
+        # binning, and the half cell it would add lengthened full-1's worst route by 0.3%.
+        hull = shapely.convex_hull(shapely.multipoints(members))
+        pad = 0.0
+        if p.box_side_cover > 0 and _is_box(hull, members, p):
+            hull = hull.minimum_rotated_rectangle
+    elif p.obstacle_hull_edge_m and len(cell_pts) >= 4:
+        # A cluster that follows a wall (a row of cabinets, posters seen off the wall) is
+        # long and thin: its full hull is a wedge across the floor. Hull edges up to
+        # obstacle_hull_edge_m follow it; a closing by hull_close_m then fills the
+        # notches such a hull cuts into a sparsely sampled table or chair.
+        ratio = _edge_ratio(cell_pts, p.obstacle_hull_edge_m)
+        if ratio is not None:
+            hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=ratio)
+            if p.hull_close_m > 0:
+                hull = hull.buffer(p.hull_close_m, quad_segs=4).buffer(-p.hull_close_m, quad_segs=4)
+    poly = _as_polygon(hull.buffer(pad + p.obstacle_margin_m, quad_segs=2))
+    return _as_polygon(poly.intersection(room)).simplify(p.simplify_m)
+
+
+def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> list[Obstacle]:
+    """Stage 7b: footprints of solid things from the rays alone (FloorplanParams.shadow_*):
+    a plain cabinet or a chair seat has too few features to form a cluster, but no ray
+    passes through it. Heights are above the floor."""
+    from scipy import ndimage as ndi
+
+    op = grid.params
+    c = op.cell_m
+    nx, nz, nb = grid.shape
+    crossed = grid.passes > 0
+    lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb) * op.band_m
+    # Support: points in voxels the rays did not carve (a stray in the open is crossed).
+    kept_hits = np.where(grid.occupied(), grid.hits, 0)
+    cum_hits = np.concatenate([np.zeros((nx, nz, 1), np.int64), np.cumsum(kept_hits, axis=2)], 2)
+    floor_band = int(np.ceil(p.floor_height_m / op.band_m))
+    gx, gz = grid.centres()
+    X, Z = np.meshgrid(gx, gz, indexing="ij")
+    inner = shapely.contains_xy(room.buffer(-p.wall_band_m), X, Z)
+    inside = shapely.contains_xy(room, X, Z)
+    r0, r1 = (int(round(v / c)) for v in p.shadow_ring_m)
+    support_r = int(np.ceil(p.shadow_support_m / c))
+    solid = np.zeros((nx, nz), bool)
+    heights = np.zeros((nx, nz))
+    # From the top down: a footprint found at a height stays; a lower height may add only
+    # what is new (a lower cabinet beside a higher one), judged on its own, so that the
+    # unseen wedge beside a tall shelf does not grow the shelf.
+    for T in np.arange(p.shadow_max_m, p.shadow_min_m - 1e-9, -p.shadow_step_m):
+        mask = (lowest >= T - 1e-9) & inner & ~solid
+        if p.shadow_open_cells:
+            mask = ndi.binary_opening(mask, iterations=p.shadow_open_cells)
+        lab, n = ndi.label(mask)
+        if n == 0:
+            continue
+        idx = np.arange(1, n + 1)
+        area = ndi.sum(mask, lab, idx) * c * c
+        near = ndi.grey_dilation(lab, size=(2 * r0 + 1, 2 * r0 + 1))
+        far = ndi.grey_dilation(lab, size=(2 * r1 + 1, 2 * r1 + 1))
+        ring = (near == 0) & (far > 0) & inside & ~solid
+        low = ndi.mean((lowest <= T - p.shadow_drop_m).astype(float), far * ring, idx)
+        k = min(nb, int(np.floor(T / op.band_m + 1e-9)) + 1)  # bands up to T (+ one)
+        pts = cum_hits[:, :, k] - cum_hits[:, :, floor_band]
+        # Points on its faces lie on the footprint's edge: count them 0.1 m around it.
+        grown = ndi.grey_dilation(lab, size=(2 * support_r + 1, 2 * support_r + 1))
+        support = ndi.sum(pts, grown, idx)
+        ok = (area >= p.shadow_min_m2) & (area <= p.shadow_max_m2)
+        ok &= np.nan_to_num(low) >= p.shadow_low_share
+        ok &= support >= p.shadow_min_points
+        objs = ndi.find_objects(lab)
+        for L in idx[ok]:
+            sl = objs[L - 1]
+            comp = lab[sl] == L
+            ii, jj = np.nonzero(comp)
+            mp = shapely.multipoints(np.column_stack([gx[ii + sl[0].start], gz[jj + sl[1].start]]))
+            if room.exterior.distance(mp) <= p.shadow_wall_m:
+                rect = shapely.minimum_rotated_rectangle(mp).buffer(c / 2, join_style="mitre")
+                if comp.sum() * c * c < p.shadow_fill * rect.area:
+                    continue
+            solid[sl] |= comp
+            heights[sl] = np.where(comp, np.maximum(heights[sl], T), heights[sl])
+    out = []
+    lab, n = ndi.label(solid)
+    for L, sl in enumerate(ndi.find_objects(lab), start=1):
+        comp = lab[sl] == L
+        sub = np.zeros((nx, nz), bool)
+        sub[sl] = comp
+        poly = mask_to_polygon(sub, grid.origin, c).simplify(p.simplify_m)
+        poly = _as_polygon(poly.intersection(room))
+        if poly.is_empty:
+            continue
+        h = float(heights[sl][comp].max())
+        for part in getattr(poly, "geoms", [poly]):
+            out.append(Obstacle(part, h, 0, None))
+    return out
+
+
+def unknown_area(
+    grid: OccupancyGrid,
+    room: Polygon,
+    cam_xz: np.ndarray,
+    p: FloorplanParams,
+    looked: np.ndarray | None = None,
+) -> Polygon | MultiPolygon:
+    """Stage 8: the part of the room that no ray crossed below `unknown_below_m`, no
+    camera looked across (`looked`, occupancy.view_sectors) and no camera stood on
+    (within `unknown_camera_m`), in pieces of at least `unknown_min_m2` after an opening
+    by `unknown_open_m`."""
+    seen = grid.seen_below(p.unknown_below_m)
+    if looked is not None:
+        seen |= looked
+    c = grid.params.cell_m
+    r = int(np.ceil(p.unknown_camera_m / c))
+    ij = grid.cell_of(cam_xz)
+    nx, nz = seen.shape
+    for di in range(-r, r + 1):
+        for dj in range(-r, r + 1):
+            if (di * di + dj * dj) * c * c > p.unknown_camera_m**2:
+                continue
+            a, b = ij[:, 0] + di, ij[:, 1] + dj
+            ok = (a >= 0) & (a < nx) & (b >= 0) & (b < nz)
+            seen[a[ok], b[ok]] = True
+    unseen = mask_to_polygon(~seen, grid.origin, c)
+    unseen = _as_polygon(unseen.intersection(room))
+    if p.unknown_open_m > 0:
+        unseen = _as_polygon(
+            unseen.buffer(-p.unknown_open_m, join_style="mitre").buffer(
+                p.unknown_open_m, join_style="mitre"
+            )
+        )
+    parts = [g for g in getattr(unseen, "geoms", [unseen]) if g.area >= p.unknown_min_m2]
+    if not parts:
+        return Polygon()
+    # Cell staircases would give the route's visibility graph a corner every 5 cm.
+    return _as_polygon(shapely.union_all(parts).intersection(room).simplify(p.simplify_m))
+
+
+def mask_to_polygon(mask: np.ndarray, origin: np.ndarray, cell: float) -> Polygon | MultiPolygon:
+    """The union of the True cells of a (nx, nz) grid as polygons: runs along z first,
+    so that shapely unions thousands of strips instead of hundreds of thousands of cells."""
+    nx, nz = mask.shape
+    padded = np.zeros((nx, nz + 2), bool)
+    padded[:, 1:-1] = mask
+    d = np.diff(padded.astype(np.int8), axis=1)
+    si, sj = np.nonzero(d == 1)  # run starts (column index into mask)
+    ei, ej = np.nonzero(d == -1)  # run ends (exclusive)
+    if len(si) == 0:
+        return Polygon()
+    x0 = origin[0] + si * cell
+    strips = shapely.box(x0, origin[1] + sj * cell, x0 + cell, origin[1] + ej * cell)
+    return _as_polygon(shapely.union_all(strips))
+
+
+def walkable_area(
+    room: Polygon, blocked, unknown, cam_xz: np.ndarray, p: FloorplanParams
+) -> Polygon | MultiPolygon:
+    """Stage 9: the room minus obstacles and unknown; an opening by `sliver_m` removes
+    slivers between obstacles and walls that nobody walks through; pieces without a
+    camera are kept only when larger than `reach_min_m2` (tiny gaps behind furniture)."""
+    walkable = _as_polygon(room.difference(blocked).difference(unknown))
+    walkable = _as_polygon(
+        walkable.buffer(-p.sliver_m, join_style="mitre").buffer(p.sliver_m, join_style="mitre")
+    )
+    walkable = _as_polygon(walkable.intersection(room).difference(blocked).difference(unknown))
+    parts = list(getattr(walkable, "geoms", [walkable]))
+    cam_pts = shapely.points(cam_xz)
+    reach = [g for g in parts if shapely.intersects(g, cam_pts).any() or g.area > p.reach_min_m2]
+    return shapely.union_all(reach) if reach else walkable
+
+
 def build_floorplan(
     points: np.ndarray,
     camera_centers: np.ndarray,
     params: FloorplanParams | None = None,
     view_dirs: np.ndarray | None = None,
+    rays: Rays | None = None,
+    precise: np.ndarray | None = None,
 ) -> Floorplan:
-    """Floor plan from world-frame points (N, 3) and camera centres (M, 3); `view_dirs`
-    (N, 2), each point's mean viewing direction in plan, lets a face seen from one side
-    stand for the solid behind it (FloorplanParams.thin_m)."""
+    """Floor plan from world-frame points (N, 3) and camera centres (M, 3).
+
+    `view_dirs` (N, 2), each point's mean viewing direction in plan, lets a face seen
+    from one side stand for the solid behind it (FloorplanParams.thin_m). `rays` (the
+    map's observations of these points) turns on free-space carving (stage 5) and the
+    unknown area (stage 8); then `precise` (N,) marks the points precise enough to shape
+    obstacles by themselves, and the others count only where the rays confirm them."""
     p = params or FloorplanParams()
     t0 = time.perf_counter()
     points = np.asarray(points, dtype=float).reshape(-1, 3)
@@ -501,171 +991,94 @@ def build_floorplan(
         raise FloorplanError(f"{len(points)} points: too few for a floor plan (need 100)")
     if len(cams) == 0:
         raise FloorplanError("no camera positions: the free space cannot be inferred")
-    finite = np.isfinite(points).all(axis=1)
-    vdir = None
+    n = len(points)
+    precise = np.ones(n, bool) if precise is None else np.asarray(precise, bool).reshape(n)
+    if rays is not None and view_dirs is None:
+        view_dirs = rays.view_dirs(points, cams)
     if view_dirs is not None:
-        vdir = np.asarray(view_dirs, dtype=float).reshape(-1, 2)
-        if len(vdir) != len(points):
-            raise FloorplanError(f"{len(vdir)} view directions for {len(points)} points")
-        vdir = vdir[finite]
-    points = points[finite]
-    stats: dict = {"points_in": int(len(points))}
+        view_dirs = np.asarray(view_dirs, dtype=float).reshape(-1, 2)
+        if len(view_dirs) != n:
+            raise FloorplanError(f"{len(view_dirs)} view directions for {n} points")
+    finite = np.isfinite(points).all(axis=1)
+    stats: dict = {"points_in": int(finite.sum())}
 
-    # A photo registered with a wrong pose (a structure-less fallback can place one
-    # kilometres away) is no photographer: cameras outside the bulk of the cloud go.
-    lo, hi = np.percentile(points, 1, axis=0), np.percentile(points, 99, axis=0)
-    sane = np.all((cams >= lo - p.camera_margin_m) & (cams <= hi + p.camera_margin_m), axis=1)
+    sane = select_cameras(points[finite], cams, p)  # 1
     stats["cameras_dropped"] = int((~sane).sum())
-    cams = cams[sane]
-    if len(cams) == 0:
+    if rays is not None:  # observations keep their camera indices: move the dropped away
+        cams = np.where(sane[:, None], cams, np.nan)
+    good_cams = cams[sane]
+    if len(good_cams) == 0:
         raise FloorplanError("no camera position lies within the point cloud")
-    keep = _remove_outliers(points, p)
-    # Far from every photographer a point is a wrong match (some land hundreds of metres
-    # away, in groups the neighbour test keeps); one would blow up the room outline.
-    far = cKDTree(cams[:, [0, 2]]).query(points[:, [0, 2]])[0] > p.max_view_m
-    stats["far_removed"] = int((far & keep).sum())
-    keep &= ~far
-    stats["outliers_removed"] = int((~keep).sum())
-    # Horizontal surfaces are sought among every point the far test keeps: a table top's
-    # points are often too far apart for the outlier test.
-    surf_pts = points[~far]
-    points = points[keep]
-    vdir = vdir[keep] if vdir is not None else None
-    # Heights are taken from the floor layer the cloud shows: geo-referencing puts it near
-    # y = 0, but a few centimetres off would turn the whole floor into obstacles.
-    floor_y = _estimate_floor(points[:, 1], p)
+    # Stage 2 judges the precise points only: the imprecise ones wait for the rays.
+    judged = finite & precise
+    keep = np.zeros(n, bool)
+    far = np.zeros(n, bool)
+    keep[judged], far[judged] = clean_cloud(points[judged], good_cams, p)  # 2
+    stats["far_removed"] = int(far.sum())
+    far[finite & ~precise] = (
+        cKDTree(good_cams[:, [0, 2]]).query(points[finite & ~precise][:, [0, 2]])[0] > p.max_view_m
+    )
+    stats["outliers_removed"] = int((judged & ~keep).sum())
+    floor_y, ceiling = floor_and_ceiling(points[keep, 1], good_cams[:, 1], p)  # 3
     stats["floor_y_m"] = round(floor_y, 3)
-    y = points[:, 1] - floor_y
-    cams = cams - [0.0, floor_y, 0.0]
-    xz = points[:, [0, 2]]
-    cam_xz = cams[:, [0, 2]]
-
-    ceiling = _estimate_ceiling(y, cams[:, 1], p)
     stats["ceiling_m"] = None if not np.isfinite(ceiling) else round(ceiling, 3)
-    not_ceiling = y < ceiling - p.ceiling_margin_m
-    floor = y < p.floor_height_m
-    # Below and around the photographers: floor and whatever noise lies on it.
-    near_cam = np.zeros(len(points), bool)
-    for idx in cKDTree(xz).query_ball_point(cam_xz, p.camera_clear_radius_m):
-        near_cam[idx] = True
-    near_cam &= y < p.camera_floor_height_m
-    stats["floor_removed"] = int((floor | near_cam).sum())
-    stats["ceiling_removed"] = int((~not_ceiling).sum())
-
-    # Room outline: every point (floor and ceiling too: they reach the walls where a plain
-    # wall has no features) and the cameras. Walls bound that set, so a tight concave hull
-    # follows them. Cells with a single point are dropped: stray points outside the room.
-    if (not_ceiling & ~floor).sum() < 100:
+    world = points - [0.0, floor_y, 0.0]  # heights above the floor from here on
+    cams = cams - [0.0, floor_y, 0.0]
+    good_cams = good_cams - [0.0, floor_y, 0.0]
+    xz, y = world[:, [0, 2]], world[:, 1]
+    cam_xz = good_cams[:, [0, 2]]
+    if (keep & (y < ceiling - p.ceiling_margin_m) & (y >= p.floor_height_m)).sum() < 100:
         raise FloorplanError("almost every point is floor or ceiling: no walls or furniture")
-    cells, _, counts = _grid_cells(xz, p.room_grid_m)
-    near = cKDTree(cells).query_ball_point(cells, 0.3, return_length=True)
-    room_cells = np.vstack([cells[(counts >= 2) | (near >= 2)], cam_xz])
-    room = _room_outline(room_cells, p)
-    if room.is_empty or room.area < 1.0:
-        raise FloorplanError("room outline is empty or smaller than 1 m^2: is the map metric?")
+    room = room_outline(xz[keep], cam_xz, p)  # 4
+    if rays is not None and p.room_rectangle:
+        room = shapely.orient_polygons(room.minimum_rotated_rectangle)
     stats["room_vertices"] = len(room.exterior.coords) - 1
-    ring = room.exterior
 
-    cand = not_ceiling & ~floor & ~near_cam & (y < p.max_obstacle_height_m)
-    cxz, cy = xz[cand], y[cand]
-    cvd = vdir[cand] if vdir is not None else None
-    # Wall points: those in a band along the outline. They define the room, not obstacles.
-    dist_to_ring = shapely.distance(ring, shapely.points(cxz))
-    interior = dist_to_ring > p.wall_band_m
-    cxz, cy = cxz[interior], cy[interior]
-    cvd = cvd[interior] if cvd is not None else None
-    stats["wall_points"] = int((~interior).sum())
-    # The hull runs along the outermost wall samples; the wall surface is where they are
-    # dense, so move the outline in by the median depth of the wall band.
-    wall_depth = float(np.median(dist_to_ring[~interior])) if (~interior).any() else 0.0
-    room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
-    stats["wall_inset_m"] = round(wall_depth, 3)
-
-    dense = _kth_neighbor_distance(cKDTree(cxz), cxz, p.min_neighbors) <= p.density_radius_m
-    stats["sparse_removed"] = int((~dense).sum())
-    cxz, cy = cxz[dense], cy[dense]
-    cvd = cvd[dense] if cvd is not None else None
-
-    obstacles: list[Obstacle] = []
-    if len(cxz) >= p.min_points:
-        centres, inverse, counts = _grid_cells(cxz, p.grid_m)
-        # Cells, not points, are linked: a gap of `cluster_gap_m` between cell centres.
-        pairs = cKDTree(centres).query_pairs(p.cluster_gap_m, output_type="ndarray")
-        n = len(centres)
-        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-        n_comp, label = connected_components(graph, directed=False)
-        point_label = label[inverse]
-        pts_per = np.bincount(point_label, minlength=n_comp)
-        for c in range(n_comp):
-            if pts_per[c] < p.min_points:
-                continue
-            members = cxz[point_label == c]
-            # A stray point (a wrong match) joined to a dense cluster would stretch its hull
-            # into the aisle: in a dense cluster, points with fewer than `trim_min` others
-            # within `trim_radius_m` go. A sparse cluster (a table top) keeps all.
-            tree = cKDTree(members)
-            if np.median(_kth_neighbor_distance(tree, members, p.trim_dense - 1)) <= 0.2:
-                members = members[
-                    _kth_neighbor_distance(tree, members, p.trim_min) <= p.trim_radius_m
-                ]
-            cell_pts, _, _ = _grid_cells(members, p.grid_m)
-            hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
-            # Half a cell: cells are centres of p.grid_m squares.
-            pad = p.grid_m / 2
-            if float(np.percentile(cy[point_label == c], 95)) <= p.low_hull_m:
-                # The points themselves, not their cells: a convex hull needs no binning,
-                # and the half cell it would add lengthened full-1's worst route by 0.3%.
-                hull = shapely.convex_hull(shapely.multipoints(members))
-                pad = 0.0
-                if p.box_side_cover > 0 and _is_box(hull, members, p):
-                    hull = hull.minimum_rotated_rectangle
-            elif p.obstacle_hull_edge_m and len(cell_pts) >= 4:
-                # A cluster that follows a wall (a row of cabinets, posters seen off the
-                # wall) is long and thin: its full hull is a wedge across the floor. Hull
-                # edges up to obstacle_hull_edge_m follow it; a closing by
-                # hull_close_m then fills the notches such a hull cuts into a sparsely
-                # sampled table or chair.
-                ratio = _edge_ratio(cell_pts, p.obstacle_hull_edge_m)
-                if ratio is not None:
-                    hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=ratio)
-                    if p.hull_close_m > 0:
-                        hull = hull.buffer(p.hull_close_m, quad_segs=4).buffer(
-                            -p.hull_close_m, quad_segs=4
-                        )
-            poly = _as_polygon(hull.buffer(pad + p.obstacle_margin_m, quad_segs=2))
-            poly = _as_polygon(poly.intersection(room)).simplify(p.simplify_m)
-            if poly.is_empty or poly.area < 1e-3:
-                continue
-            h = float(np.percentile(cy[point_label == c], 95))
-            vd = None
-            if cvd is not None:
-                m = cvd[point_label == c].mean(axis=0)
-                if np.linalg.norm(m) > 0.5:  # the cameras agree on a side
-                    vd = tuple(float(v) for v in m / np.linalg.norm(m))
-            for part in getattr(poly, "geoms", [poly]):
-                obstacles.append(Obstacle(part, h, int(pts_per[c]), vd))
+    grid = None
+    evidence = keep.copy()
+    if rays is not None:  # 5
+        t = time.perf_counter()
+        ok = finite & np.isfinite(y)
+        grid, confirmed = free_space(np.where(ok[:, None], world, 0.0), cams, rays, room, p)
+        confirmed &= ok
+        # Precise points the rays cross are strays; imprecise ones they confirm count.
+        surface_evidence = confirmed & ((keep & precise) | ~precise) & ~far
+        evidence = confirmed & keep & precise if p.imprecise_surfaces_only else surface_evidence
+        stats["free_space"] = {
+            "rays": grid.rays,
+            "samples": grid.samples,
+            "grid": list(grid.shape),
+            "precise_carved": int((keep & precise & ~confirmed).sum()),
+            "imprecise_confirmed": int((~precise & confirmed).sum()),
+            "seconds": round(time.perf_counter() - t, 3),
+        }
+    cand, room_in, cand_stats = obstacle_points(xz, y, evidence, cam_xz, room, ceiling, p)  # 6
+    stats.update(cand_stats)
+    cvd = view_dirs[cand] if view_dirs is not None else None
+    obstacles = cluster_obstacles(xz[cand], y[cand], cvd, room_in, p)  # 7
     stats["clusters"] = len(obstacles)
     if p.thin_depth_m > 0:
-        stats["thin_extruded"] = _extrude_thin(obstacles, room, p)
+        stats["thin_extruded"] = _extrude_thin(obstacles, room_in, p)
     if p.surface_min_points > 0:  # after: a surface joined to a face makes it look deep
-        stats["surfaces"] = _add_surfaces(obstacles, surf_pts, floor_y, room, p)
-
+        surf = surface_evidence if rays is not None else finite & precise & ~far
+        stats["surfaces"] = _add_surfaces(obstacles, world[surf], 0.0, room_in, p)
+    if grid is not None and p.shadow_min_points > 0:  # 7b
+        shadows = solid_shadows(grid, room_in, p)
+        stats["shadows"] = len(shadows)
+        obstacles += shadows
     blocked = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
-    walkable = _as_polygon(room.difference(blocked))
-    # Opening: removes slivers between obstacles and walls that nobody can walk through.
-    walkable = _as_polygon(
-        walkable.buffer(-p.sliver_m, join_style="mitre").buffer(p.sliver_m, join_style="mitre")
-    )
-    walkable = _as_polygon(walkable.intersection(room).difference(blocked))
-    # Keep free floor that a photographer can reach; pieces without cameras are tiny
-    # enclosed gaps (behind furniture) that the route could never use.
-    parts = list(getattr(walkable, "geoms", [walkable]))
-    cam_pts = shapely.points(cam_xz)
-    reach = [g for g in parts if shapely.intersects(g, cam_pts).any() or g.area > 2.0]
-    walkable = shapely.union_all(reach) if reach else walkable
+    unknown = Polygon()
+    if grid is not None:  # 8
+        ok = np.isfinite(cams).all(axis=1)[rays.obs_cam]
+        looked = view_sectors(cams, world, rays.obs_point[ok], rays.obs_cam[ok], grid,
+                              p.view_sector_deg, p.view_fill_sectors, p.occupancy.stop_short_m)  # fmt: skip
+        unknown = unknown_area(grid, room_in, cam_xz, p, looked)
+        unknown = _as_polygon(unknown.difference(blocked))
+    stats["unknown_m2"] = round(float(unknown.area), 3)
+    walkable = walkable_area(room_in, blocked, unknown, cam_xz, p)  # 9
     stats["walkable_area_m2"] = round(float(walkable.area), 3)
     stats["build_s"] = round(time.perf_counter() - t0, 3)
-    return Floorplan(room, obstacles, walkable, p, stats)
+    return Floorplan(room_in, obstacles, walkable, p, stats, unknown)
 
 
 def write_geojson(fp: Floorplan, path: str | Path) -> Path:
@@ -678,8 +1091,10 @@ def write_geojson(fp: Floorplan, path: str | Path) -> Path:
 def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
     """Obstacle outlines extruded from y = 0 to their height, as Wavefront OBJ text.
 
-    Side walls are quads; caps are triangulated with `triangle` so concave outlines close."""
-    import triangle as tr
+    Side walls are quads; caps are the constrained Delaunay triangulation of the outline
+    (GEOS, `triangulate.cap_triangles`), so concave outlines close. An outline GEOS cannot
+    triangulate without new vertices (a repeated or collinear ring) keeps its sides only."""
+    from pipeline.navigation.triangulate import cap_triangles
 
     lines = ["# indoornav obstacles: world frame, metres, +Y up"]
     base = 1
@@ -698,12 +1113,12 @@ def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
             j = (i + 1) % n
             a, b, c, d = base + i, base + j, base + n + j, base + n + i
             lines.append(f"f {a} {d} {c} {b}")
-        seg = np.stack([np.arange(n), (np.arange(n) + 1) % n], axis=1)
-        t = tr.triangulate({"vertices": ring, "segments": seg}, "p")
-        # Caps reuse the ring vertices; Triangle adds none with plain "p" on a simple ring.
-        if len(t["vertices"]) == n:
-            for a, b, c in t["triangles"]:
-                lines.append(f"f {base + n + a} {base + n + c} {base + n + b}")
-                lines.append(f"f {base + a} {base + b} {base + c}")
+        try:
+            caps = cap_triangles(ring)
+        except ValueError:
+            caps = np.zeros((0, 3), np.int64)
+        for a, b, c in caps:
+            lines.append(f"f {base + n + a} {base + n + c} {base + n + b}")
+            lines.append(f"f {base + a} {base + b} {base + c}")
         base += 2 * n
     return "\n".join(lines) + "\n"
