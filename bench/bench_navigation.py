@@ -45,6 +45,7 @@ from pipeline.navigation.build import (  # noqa: E402
     NavigationParams,
     build_navigation,
     cloud_from_reconstruction,
+    observations_from_reconstruction,
 )
 from pipeline.navigation.floorplan import build_floorplan  # noqa: E402
 from pipeline.navigation.instructions import PhotoChooser, _leg_to_next  # noqa: E402
@@ -201,6 +202,7 @@ def main() -> int:
     rec = pycolmap.Reconstruction(str(model))
     params = NavigationParams()
     points, centers, view_dirs = cloud_from_reconstruction(rec, params, with_view_dirs=True)
+    obs = observations_from_reconstruction(rec)  # what the floor plan is built from
     views = views_from_reconstruction(rec)
     print(
         f"model {model}: {len(rec.images)} photos, {len(rec.points3D)} points, {len(points)} used"
@@ -210,8 +212,7 @@ def main() -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     bundle = ROOT / "data" / "navbench" / scene.name  # git-ignored: artefacts are MBs
     pois = scene_pois(boxes, true_walk, centers[0, [0, 2]])
-    report = build_navigation(bundle, points=points, camera_centers=centers, views=views,
-                              view_dirs=view_dirs, pois=pois, params=params)  # fmt: skip
+    report = build_navigation(bundle, observations=obs, views=views, pois=pois, params=params)
     nav = Navigation.load(bundle)
     q = plan_quality(boundary, true_walk, nav.boundary, nav.walkable)
 

@@ -873,7 +873,7 @@ def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> lis
             comp = lab[sl] == L
             ii, jj = np.nonzero(comp)
             mp = shapely.multipoints(np.column_stack([gx[ii + sl[0].start], gz[jj + sl[1].start]]))
-            if room.exterior.distance(mp) <= p.shadow_wall_m:
+            if p.shadow_wall_m < 0 or room.exterior.distance(mp) <= p.shadow_wall_m:
                 rect = shapely.minimum_rotated_rectangle(mp).buffer(c / 2, join_style="mitre")
                 if comp.sum() * c * c < p.shadow_fill * rect.area:
                     continue
@@ -885,7 +885,12 @@ def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> lis
         comp = lab[sl] == L
         sub = np.zeros((nx, nz), bool)
         sub[sl] = comp
-        poly = mask_to_polygon(sub, grid.origin, c).simplify(p.simplify_m)
+        # A staircase of cells would give the route's visibility graph a corner every
+        # cell: simplified by one cell, or its convex hull when that is nearly the same.
+        poly = mask_to_polygon(sub, grid.origin, c).simplify(max(p.simplify_m, c))
+        hull = poly.convex_hull
+        if poly.area >= p.shadow_fill * hull.area:
+            poly = hull
         poly = _as_polygon(poly.intersection(room))
         if poly.is_empty:
             continue
@@ -1064,6 +1069,9 @@ def build_floorplan(
         stats["surfaces"] = _add_surfaces(obstacles, world[surf], 0.0, room_in, p)
     if grid is not None and p.shadow_min_points > 0:  # 7b
         shadows = solid_shadows(grid, room_in, p)
+        # A shadow inside an obstacle the points already outline adds only corners.
+        found = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
+        shadows = [o for o in shadows if o.polygon.difference(found).area > 0.1 * o.polygon.area]
         stats["shadows"] = len(shadows)
         obstacles += shadows
     blocked = shapely.union_all([o.polygon for o in obstacles]) if obstacles else Polygon()
