@@ -105,6 +105,39 @@ def small_scene() -> Path:
     return _scene("small", 1)
 
 
+@pytest.fixture(scope="session")
+def varied_scene() -> Path:
+    """A varied rendered room (seed 1: 11.5 m x 8 m, 155 photos, an island of two plain
+    low cabinets, a table with chairs against a wall; docs/scene.md). About 3 min to
+    render on 2 cores, reused afterwards."""
+    return _scene("varied", 1)
+
+
+@pytest.fixture(scope="session")
+def varied_bundle(varied_scene, tmp_path_factory) -> Path:
+    """The varied room's photos, SIFT features matched and triangulated by pycolmap from
+    the true poses (as `loc_small_bundle`; about 1 min)."""
+    import json
+
+    from pipeline.geometry import Pose
+    from pipeline.localization.refmap import build_reference_map
+
+    gt = varied_scene / "ground_truth"
+    truth = json.loads((gt / "images.json").read_text())
+    cam = json.loads((gt / "scene.json").read_text())["camera"]
+    out = tmp_path_factory.mktemp("varied") / "bundle"
+    build_reference_map(
+        varied_scene / "images",
+        out,
+        known_poses={t["name"]: Pose.from_json(t["cam_from_world"]) for t in truth},
+        sequential_overlap=5,
+        max_num_features=4096,
+        camera_model=cam["model"],
+        camera_params=",".join(str(p) for p in cam["params"]),
+    )
+    return out
+
+
 DATASETS = ROOT.parent / "shared" / "datasets"
 
 

@@ -178,7 +178,8 @@ def test_carve_counts_one_pass_per_ray_and_voxel():
     cam, point = np.array([[0.025, 1.05, 0.525]]), np.array([[3.025, 1.05, 0.525]])
     fine = carve(point, cam, [0], [0], OccupancyParams(step_m=0.01), bounds=BOUNDS)
     assert fine.passes.max() == 1  # five samples in each voxel, one pass
-    assert fine.samples > 4 * carve(point, cam, [0], [0], OP, bounds=BOUNDS).samples
+    coarse = carve(point, cam, [0], [0], OccupancyParams(step_m=0.05), bounds=BOUNDS)
+    assert fine.samples > 4 * coarse.samples
     three = carve(point, cam, [0, 0, 0], [0, 0, 0], OP, bounds=BOUNDS)
     assert three.passes[_voxel(three, 1.525, 1.05, 0.525)] == 3
 
@@ -203,14 +204,6 @@ def test_carve_clips_rays_to_the_height_range():
             assert bands.min() == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="carve samples every step_m = cell_m and floors float indices: a sample on a "
-    "cell boundary lands in the previous cell and the next one skips a whole voxel (the "
-    "ray from (0, 1.05, 0.52) to (3, 1.05, 0.52) misses x in [1.0, 1.05), [1.25, 1.3), "
-    "[1.5, 1.55), [1.8, 1.85), [2.0, 2.05), [2.25, 2.3), [2.5, 2.55): 7 of the 55 voxels "
-    "before its stop get no pass)",
-)
 def test_carve_an_axis_aligned_ray_passes_every_voxel_it_crosses():
     cam, point = np.array([[0.0, 1.05, 0.52]]), np.array([[3.0, 1.05, 0.52]])
     g = carve(point, cam, [0], [0], OP, bounds=BOUNDS)

@@ -40,7 +40,11 @@ def acc_obs(loc_small_bundle) -> Observations:
 @pytest.fixture(scope="module")
 def acc_truth(small_scene) -> dict:
     """label -> true footprint, plus "walkable" and "boundary"."""
-    gt = json.loads((small_scene / "ground_truth" / "floorplan.geojson").read_text())
+    return _truth(small_scene)
+
+
+def _truth(scene) -> dict:
+    gt = json.loads((scene / "ground_truth" / "floorplan.geojson").read_text())
     out = {}
     for f in gt["features"]:
         props = f["properties"]
@@ -88,10 +92,45 @@ def _sparse_cabinet(obs: Observations, footprint, keep: int = 5) -> Observations
     return obs.subset(mask)
 
 
+@pytest.mark.slow
+def test_sparsely_seen_low_cabinet_island_is_an_obstacle(varied_bundle, varied_scene):
+    """The varied room's island of two plain low cabinets (painted sides, one front each)
+    is seen by 15 and 5 map points: no cluster forms, and without the rays both are
+    walkable (measured: covered 0.000 / 0.000). The rays pass beside them low and over
+    them high but never through them (FloorplanParams.shadow_*)."""
+    import pycolmap
+
+    obs = observations_from_reconstruction(pycolmap.Reconstruction(str(varied_bundle / "model")))
+    truth = _truth(varied_scene)
+    boxes = {
+        b["label"]: b for b in json.loads((varied_scene / "ground_truth/boxes.json").read_text())
+    }
+    for label in ("cabinet_1", "cabinet_2"):
+        lo, hi = np.array(boxes[label]["min"]) - 0.05, np.array(boxes[label]["max"]) + 0.05
+        on = np.all((obs.points >= lo) & (obs.points <= hi), axis=1).sum()
+        assert on <= 40, (label, on)  # sparsely seen: measured 15 and 5 points
+    fp = _plan(obs)
+    # Two builds of the same photos (pycolmap's matching is not deterministic) measured
+    # cabinet_1 0.93 / 0.95 and the lower cabinet_2 beside it 0.99 / 0.46: it stands in
+    # cabinet_1's shadow, and only rays from some photos pass low beside it. The island
+    # as a whole: 0.96 / 0.73. Walkable precision 0.985 / 0.979.
+    island = truth["cabinet_1"].union(truth["cabinet_2"])
+    assert _covered(fp, truth["cabinet_1"]) >= 0.8, round(_covered(fp, truth["cabinet_1"]), 3)
+    assert _covered(fp, island) >= 0.6, round(_covered(fp, island), 3)
+    assert _precision(fp, truth) >= 0.97
+    # Without the rays neither is an obstacle (measured 0.000 / 0.000).
+    m = NavigationParams().precise_mask(obs)
+    vd = Rays.of(obs).view_dirs(obs.points, obs.cameras)[m]
+    bare = build_floorplan(obs.points[m], obs.cameras, FloorplanParams(), view_dirs=vd)
+    assert _covered(bare, island) < 0.3
+
+
 @pytest.mark.xfail(
     strict=True,
     raises=AssertionError,
-    reason="measured: cabinet_1 with 5 of its 531 nearby points left is covered 0.2% "
+    reason="a known limit: a cabinet against a wall with its features removed is not found "
+    "(near walls rays seldom go low, so its shadow cannot be told from the floor's). "
+    "Measured: cabinet_1 with 5 of its 531 nearby points left is covered 0.2% "
     "(any 5 of them; also with the wall above it kept). No cluster; solid_shadows' only "
     "candidate over it (T = 1.5-1.8 m: 1.03-1.07 m^2 holding 43% of the cabinet, ring "
     "0.60-0.91, 5 support points) lies 0.18 m from the wall and fills 0.61-0.63 < "
@@ -99,7 +138,7 @@ def _sparse_cabinet(obs: Observations, footprint, keep: int = 5) -> Observations
     "aisle; nor is it unknown: rays over it at 1.2-2.0 m count as seen below "
     "unknown_below_m = 2 m",
 )
-def test_sparsely_seen_low_cabinet_is_an_obstacle(acc_obs, acc_truth):
+def test_featureless_cabinet_against_a_wall_is_not_found_yet(acc_obs, acc_truth):
     cab = acc_truth["cabinet_1"]
     sub = _sparse_cabinet(acc_obs, cab)
     assert len(acc_obs.points) - len(sub.points) > 500  # measured 526 points removed

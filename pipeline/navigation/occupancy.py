@@ -34,8 +34,10 @@ class OccupancyParams:
     # cell / sin(a); 0.2 m keeps rays at 15 degrees or more off the surface's voxels.
     stop_short_m: float = 0.2
     # Rays are sampled every `step_m` along their length (m); consecutive samples in one
-    # voxel count once. One cell: a ray may skip the corner of a voxel it grazes.
-    step_m: float = 0.05
+    # voxel count once. Half a cell: every voxel a ray crosses gets a sample except the
+    # corners it grazes (at one cell, a sample on a cell boundary skipped the next cell:
+    # 14% of the voxels of level rays got no pass).
+    step_m: float = 0.025
     # Log-odds of one hit and one pass (OctoMap's defaults: p = 0.7 and 0.4).
     log_hit: float = 0.85
     log_pass: float = -0.4
