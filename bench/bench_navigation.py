@@ -3,10 +3,17 @@ build time, instruction-photo rules, and the pictures.
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_navigation.py \
         --scene data/scenes/full-1 (--bundle DIR | --model DIR) [--out-dir DIR]
+    RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_navigation.py --seeds 1-8 --tune 1-2
+
+With `--seeds` (the default without a model): the floor plan over many varied rooms, each
+rendered and mapped by the mapping pipeline (bench/navigation_scenes.py, reused), a table
+per seed, the worst seed and the split between tuning and report seeds, in
+bench/results/navigation_seeds.json, and the worst seeds' plans as pictures
+(bench/navigation_seeds.py). Otherwise one scene in depth:
 
 - The cloud: the reconstructed model of the scene (`--bundle`: a map bundle, its model/;
-  `--model`: a COLMAP model directory), geo-referenced to the true frame with the GCPs.
-  Points seen by at least 3 photos; camera centres of the registered photos.
+  `--model`: a COLMAP model directory), geo-referenced to the true frame with the GCPs:
+  every point seen by 2+ photos with the rays that saw it (the floor plan carves them).
 - Floor plan against ground_truth/floorplan.geojson: walkable IoU, obstacle IoU (room minus
   walkable, against the true obstacles) and walkable precision (DESIGN.md).
 - Route cases (ground_truth/routes.json): our length (snapping included) / the optimal
@@ -185,9 +192,11 @@ def main() -> int:
     ap.add_argument("--seeds", default=None,
                     help="many rooms instead of one scene: varied seeds, e.g. 1-10 (rendered and "
                          "mapped by bench/navigation_scenes.py, reused when present)")  # fmt: skip
-    ap.add_argument("--tune", default="1-3", help="with --seeds: the seeds rules were tuned on")
+    ap.add_argument("--tune", default="1-2", help="with --seeds: the seeds rules were tuned on")
     args = ap.parse_args()
-    if args.seeds:
+    if args.seeds or not (args.bundle or args.model):
+        # Without a model of one scene: the floor plan over many rooms (make bench).
+        args.seeds = args.seeds or "1-8"
         return seeds_main(args)
     import pycolmap
 
