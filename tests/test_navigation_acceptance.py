@@ -110,10 +110,10 @@ def test_sparsely_seen_low_cabinet_island_is_an_obstacle(varied_bundle, varied_s
         on = np.all((obs.points >= lo) & (obs.points <= hi), axis=1).sum()
         assert on <= 40, (label, on)  # sparsely seen: measured 15 and 5 points
     fp = _plan(obs)
-    # Two builds of the same photos (pycolmap's matching is not deterministic) measured
-    # cabinet_1 0.93 / 0.95 and the lower cabinet_2 beside it 0.99 / 0.46: it stands in
-    # cabinet_1's shadow, and only rays from some photos pass low beside it. The island
-    # as a whole: 0.96 / 0.73. Walkable precision 0.985 / 0.979.
+    # Five builds of the same photos measured cabinet_1 0.93-0.95 and the lower cabinet_2
+    # beside it 0.46 (four builds; 0.99 in one): it stands in cabinet_1's shadow, and
+    # only rays from some photos pass low beside it. The island as a whole: 0.74 (0.96).
+    # Walkable precision 0.979-0.985.
     island = truth["cabinet_1"].union(truth["cabinet_2"])
     assert _covered(fp, truth["cabinet_1"]) >= 0.8, round(_covered(fp, truth["cabinet_1"]), 3)
     assert _covered(fp, island) >= 0.6, round(_covered(fp, island), 3)
