@@ -375,6 +375,10 @@ def seeds_main(args) -> int:
     for seed in seeds:
         scenes.ensure(seed)
         row = ns.evaluate(scenes.scene_dir(seed), scenes.map_dir(seed))
+        # Side by side: the same map's plan from the precise points alone, without the
+        # rays (the method before free-space carving).
+        before = ns.evaluate(scenes.scene_dir(seed), scenes.map_dir(seed), rays=False)
+        row["without_rays"] = {k: before[k] for k in ns.BEFORE_KEYS}
         row["seed"] = seed
         row["split"] = "tune" if seed in tune else "report"
         rows.append(row)
@@ -396,6 +400,8 @@ def seeds_main(args) -> int:
         "report_seeds": [r["seed"] for r in report],
         "summary_report": ns.summary(report) if report else None,
         "summary_tune": ns.summary(tuned) if tuned else None,
+        "summary_report_without_rays": ns.summary([r["without_rays"] | {"scene": r["scene"]}
+                                                   for r in report]) if report else None,
         "pictures_worst": pictures,
         "seeds": [{k: v for k, v in r.items() if not k.startswith("_")} for r in rows],
     }  # fmt: skip
@@ -405,6 +411,8 @@ def seeds_main(args) -> int:
     out.write_text(json.dumps(result, indent=1))
     print("\nper seed")
     print(ns.table(rows))
+    print("\nthe same maps without the rays (precise points only, the previous method)")
+    print(ns.table([{**r["without_rays"], "scene": r["scene"], "split": r["split"]} for r in rows]))
     for name, summ in (("report seeds (never looked at while tuning)", result["summary_report"]),
                        ("tuning seeds", result["summary_tune"])):  # fmt: skip
         if summ:

@@ -169,6 +169,9 @@ def evaluate(
     }
 
 
+BEFORE_KEYS = ("walkable_iou", "walkable_precision", "obstacle_iou", "coverage_min", "unknown_m2",
+               "crossing", "partial", "max_ratio", "mean_ratio", "route_p99_ms")  # fmt: skip
+
 COLUMNS = [
     ("scene", "scene", "{}"),
     ("split", "split", "{}"),
