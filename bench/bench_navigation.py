@@ -3,7 +3,7 @@ build time, instruction-photo rules, and the pictures.
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_navigation.py \
         --scene data/scenes/full-1 (--bundle DIR | --model DIR) [--out-dir DIR]
-    RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_navigation.py --seeds 1-8 --tune 1-2
+    RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_navigation.py --seeds 1-10 --tune 1-2
 
 With `--seeds` (the default without a model): the floor plan over many varied rooms, each
 rendered and mapped by the mapping pipeline (bench/navigation_scenes.py, reused), a table
@@ -196,7 +196,7 @@ def main() -> int:
     args = ap.parse_args()
     if args.seeds or not (args.bundle or args.model):
         # Without a model of one scene: the floor plan over many rooms (make bench).
-        args.seeds = args.seeds or "1-8"
+        args.seeds = args.seeds or "1-10"
         return seeds_main(args)
     import pycolmap
 
