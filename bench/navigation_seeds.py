@@ -237,7 +237,8 @@ def plan_picture(row: dict, scene: Path, path: Path, px_per_m: float = 40.0) -> 
         shapely.geometry.shape(truth["features"][0]["geometry"])
     ).bounds
     m = 0.5
-    W, H = int((maxx - minx + 2 * m) * px_per_m), int((maxz - minz + 2 * m) * px_per_m) + 40
+    W = max(int((maxx - minx + 2 * m) * px_per_m), 640)
+    H = int((maxz - minz + 2 * m) * px_per_m) + 40
 
     def px(coords):
         return [((x - minx + m) * px_per_m, (z - minz + m) * px_per_m + 40) for x, z in coords]
@@ -276,9 +277,11 @@ def plan_picture(row: dict, scene: Path, path: Path, px_per_m: float = 40.0) -> 
         if rc["crosses_obstacle"]:
             c = cases[rc["id"]]
             d.line(px([c["from"][::2], c["to"][::2]]), fill=(230, 0, 0), width=1)
-    d.text((8, 8), f"{row['scene']}: walkable IoU {row['walkable_iou']:.3f}, obstacle IoU "
+    d.text((8, 6), f"{row['scene']}: walkable IoU {row['walkable_iou']:.3f}, obstacle IoU "
                    f"{row['obstacle_iou']:.3f}, min coverage {row['coverage_min']}, "
-                   f"crossing {row['crossing']}; red outline: < 80% covered; blue: unknown",
+                   f"crossing {row['crossing']}", fill=(0, 0, 0))  # fmt: skip
+    d.text((8, 22), "green/red outline: true obstacle covered / < 80% covered; grey: not "
+                    "walkable; blue: unknown; red line: a route case that crosses",
            fill=(0, 0, 0))  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
