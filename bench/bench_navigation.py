@@ -79,14 +79,11 @@ def rnd(v, nd=4):
 
 
 def plan_quality(boundary, walk, ours_boundary, ours_walk) -> dict:
-    inter = ours_walk.intersection(walk).area
-    true_obst = boundary.difference(walk)
-    our_obst = ours_boundary.difference(ours_walk)
+    """DESIGN.md's floor-plan figures (navigation_seeds.plan_quality) and both areas."""
+    from navigation_seeds import plan_quality as quality
+
     return {
-        "walkable_iou": inter / ours_walk.union(walk).area,
-        "walkable_precision": inter / ours_walk.area,
-        "walkable_recall": inter / walk.area,
-        "obstacle_iou": our_obst.intersection(true_obst).area / our_obst.union(true_obst).area,
+        **quality(boundary, walk, ours_boundary, ours_walk),
         "walkable_area_m2": ours_walk.area,
         "true_walkable_area_m2": walk.area,
     }
