@@ -15,8 +15,10 @@
 7. `cluster_obstacles`: clusters in plan, outlined (furniture by its convex hull or the
    rectangle of a box seen from two sides), faces seen from one side extruded, table tops
    sampled by a few points at one height added (`_add_surfaces`).
-8. `unknown_area` (with rays): the part of the room that no ray crossed and no camera
-   stood on: not walkable, and written as its own kind.
+   `solid_shadows` (with rays): footprints that no ray crossed below some height while
+   rays passed around them lower: plain cabinets and chair seats with too few points.
+8. `unknown_area` (with rays): the part of the room that no ray crossed, no camera
+   looked across and no camera stood on: not walkable, and written as its own kind.
 9. `walkable_area`: the room minus obstacles and unknown, without slivers, in the pieces a
    photographer can reach.
 The whole thing is written as GeoJSON (plan coordinates `[x, z]`) and extruded into an
@@ -220,6 +222,8 @@ class FloorplanParams:
     # Points within this error (px) whose voxel the rays confirm count as evidence too:
     # table tops are seen at grazing angles and triangulated imprecisely.
     evidence_max_error_px: float = 4.0
+    # ... for table-top surfaces only: in clusters they widened full-1's table groups
+    # until two merged over the 0.9 m between them (worst route 1.12 against 1.08).
     imprecise_surfaces_only: bool = True
     # Unknown: cells no ray crossed below `unknown_below_m` and farther than
     # `unknown_camera_m` from every camera; pieces smaller than `unknown_min_m2` (after an
@@ -254,10 +258,11 @@ class FloorplanParams:
     shadow_support_m: float = 0.1
     shadow_wall_m: float = 0.5
     shadow_fill: float = 0.75
-    # With the rays, the room is its outline's minimum rotated rectangle: a wall hidden
-    # behind wall cases or cabinets has no points, so the outline follows their fronts;
-    # what of the rectangle no ray crossed (behind them, or beyond the walls of an
-    # L-shaped room) is unknown, not walkable.
+    # With the rays, make the room its outline's minimum rotated rectangle (a wall hidden
+    # behind wall cases has no points, so the outline follows their fronts; what of the
+    # rectangle no ray crossed would be unknown). Off: stray points outside the walls
+    # made the rectangle too large, and on the four tuning scenes walkable IoU fell by
+    # 0.01-0.02 and varied-2's wall table grew a wedge (worst route 1.28).
     room_rectangle: bool = False
     unknown_camera_m: float = 0.3
     unknown_min_m2: float = 0.25
