@@ -261,8 +261,9 @@ class FloorplanParams:
     # With the rays, make the room its outline's minimum rotated rectangle (a wall hidden
     # behind wall cases has no points, so the outline follows their fronts; what of the
     # rectangle no ray crossed would be unknown). Off: stray points outside the walls
-    # made the rectangle too large, and on the four tuning scenes walkable IoU fell by
-    # 0.01-0.02 and varied-2's wall table grew a wedge (worst route 1.28).
+    # made the rectangle too large; on the four tuning scenes walkable IoU fell by
+    # 0.004-0.019 with it, and on full-1 a route case's start lay 1 m from any walkable
+    # floor.
     room_rectangle: bool = False
     unknown_camera_m: float = 0.3
     unknown_min_m2: float = 0.25
