@@ -128,7 +128,10 @@ def evaluate(
     truth = json.loads((gt / "floorplan.geojson").read_text())
     boundary, true_obstacles, true_walk = load_floorplan_geojson(truth)
     cases = json.loads((gt / "routes.json").read_text())
-    obs = observations(bundle, bundle.parent / "observations.npz")
+    # Cached beside the benchmark's other artefacts, never inside a map store.
+    cache = ROOT / "data" / "navbench" / scene.name / "observations.npz"
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    obs = observations(bundle, cache)
     t = time.perf_counter()
     if rays:
         fp = build_floorplan(obs.points, obs.cameras, p.floorplan, rays=Rays.of(obs),
