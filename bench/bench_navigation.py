@@ -51,7 +51,6 @@ from pipeline.geometry import Pose  # noqa: E402
 from pipeline.navigation.build import (  # noqa: E402
     NavigationParams,
     build_navigation,
-    cloud_from_reconstruction,
     observations_from_reconstruction,
 )
 from pipeline.navigation.floorplan import build_floorplan  # noqa: E402
@@ -207,8 +206,8 @@ def main() -> int:
         ap.error("give --bundle or --model: a reconstructed, geo-referenced model of the scene")
     rec = pycolmap.Reconstruction(str(model))
     params = NavigationParams()
-    points, centers, view_dirs = cloud_from_reconstruction(rec, params, with_view_dirs=True)
     obs = observations_from_reconstruction(rec)  # what the floor plan is built from
+    points, centers = obs.points[params.precise_mask(obs)], obs.cameras  # the precise cloud
     views = views_from_reconstruction(rec)
     print(
         f"model {model}: {len(rec.images)} photos, {len(rec.points3D)} points, {len(points)} used"

@@ -126,36 +126,6 @@ def observations_from_reconstruction(rec, min_track_length: int = 2) -> Observat
     )
 
 
-def cloud_from_reconstruction(rec, p: NavigationParams, with_view_dirs: bool = False):
-    """(points (N, 3), camera centres (M, 3)) of a pycolmap.Reconstruction, and with
-    `with_view_dirs` also each point's mean viewing direction in plan (N, 2; unit vectors
-    from its cameras towards it).
-
-    Only points seen by `min_track_length` photos, within `max_reprojection_error_px`,
-    and (when `min_triangulation_deg` > 0) triangulated from rays at least that far apart."""
-    centers = {iid: im.projection_center() for iid, im in rec.images.items() if im.has_pose}
-    cos_max = np.cos(np.radians(p.min_triangulation_deg))
-    pts, dirs = [], []
-    for pt in rec.points3D.values():
-        if pt.track.length() < p.min_track_length or pt.error > p.max_reprojection_error_px:
-            continue
-        C = np.array([centers[e.image_id] for e in pt.track.elements if e.image_id in centers])
-        if len(C) < 2:
-            continue
-        u = pt.xyz - C
-        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
-        if float((u @ u.T).min()) > cos_max:
-            continue
-        pts.append(pt.xyz)
-        d = u[:, [0, 2]].mean(axis=0)
-        dirs.append(d / (np.linalg.norm(d) + 1e-12))
-    points = np.array(pts).reshape(-1, 3)
-    cams = np.array(list(centers.values())).reshape(-1, 3)
-    if with_view_dirs:
-        return points, cams, np.array(dirs).reshape(-1, 2)
-    return points, cams
-
-
 def build_navigation(
     bundle_dir: str | Path,
     *,
