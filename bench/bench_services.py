@@ -133,8 +133,8 @@ def main() -> int:
     ap.add_argument("--keep", type=Path, default=None, help="INDOORNAV_HOME to keep/reuse")
     args = ap.parse_args()
 
+    from contracts import mapstore
     from contracts.storage import LocalStore
-    from pipeline import mapbundle
 
     home = args.keep or Path(tempfile.mkdtemp(prefix="bench-services-"))
     home.mkdir(parents=True, exist_ok=True)
@@ -154,7 +154,7 @@ def main() -> int:
             )
             map_id = "bench-full"
             store = LocalStore(home)
-            if mapbundle.current(store, map_id) is None:
+            if mapstore.current(store, map_id) is None:
                 if args.bundle is not None:
                     bundle = args.bundle
                     if not (bundle / "nav" / "navmesh.npz").is_file():
@@ -166,7 +166,7 @@ def main() -> int:
                         shutil.rmtree(bundle, ignore_errors=True)
                         shutil.copytree(args.bundle, bundle)
                         build_navigation(bundle)
-                    version = mapbundle.publish(store, map_id, bundle)
+                    version = mapstore.publish(store, map_id, bundle)
                     results["map"] = {
                         "source": f"published bundle {args.bundle}",
                         "version": version,

@@ -8,6 +8,8 @@ renames it; publishing a map version writes every object first and the pointer l
 from __future__ import annotations
 
 import abc
+import fcntl
+import hashlib
 import io
 import os
 import tempfile
@@ -51,6 +53,17 @@ class ObjectStore(abc.ABC):
     @abc.abstractmethod
     def delete(self, key: str) -> None: ...
 
+    # Conditional writes: what claiming a version number, moving CURRENT and holding a
+    # map's lock rest on. Several processes, on several machines, may race on one key.
+    @abc.abstractmethod
+    def get_tagged(self, key: str) -> tuple[bytes, str]:
+        """The object and a tag that changes whenever the object does (NotFound if none)."""
+
+    @abc.abstractmethod
+    def put_if(self, key: str, data: bytes, tag: str | None) -> bool:
+        """Write only if the object is unchanged since `get_tagged` gave `tag`, or, with
+        `tag=None`, only if there is no object yet. False (nothing written) otherwise."""
+
     # Conveniences built on the primitives; backends may override them for speed.
     def put_file(self, key: str, path: str | os.PathLike) -> None:
         self.put_bytes(key, Path(path).read_bytes())
@@ -92,6 +105,10 @@ class LocalStore(ObjectStore):
 
     def _path(self, key: str) -> Path:
         return self.root / _check_key(key)
+
+    def path(self, key: str) -> Path:
+        """Where the object under `key` (or the folder of keys below it) is on disk."""
+        return self._path(key)
 
     def put_bytes(self, key: str, data: bytes) -> None:
         path = self._path(key)
@@ -135,6 +152,27 @@ class LocalStore(ObjectStore):
 
     def delete(self, key: str) -> None:
         self._path(key).unlink(missing_ok=True)
+
+    def get_tagged(self, key: str) -> tuple[bytes, str]:
+        data = self.get_bytes(key)
+        return data, hashlib.sha256(data).hexdigest()
+
+    def put_if(self, key: str, data: bytes, tag: str | None) -> bool:
+        # An exclusive flock on a hidden sibling serialises the compare and the write
+        # between threads and processes of this machine (every writer of a conditional
+        # key goes through here; list() never shows dot files).
+        path = self._path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.with_name(f".{path.name}.lock"), "a+b") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                now = hashlib.sha256(path.read_bytes()).hexdigest()
+            except FileNotFoundError:
+                now = None
+            if now != tag:
+                return False
+            self.put_bytes(key, data)
+            return True
 
 
 class S3Store(ObjectStore):
@@ -230,6 +268,38 @@ class S3Store(ObjectStore):
     def put_file(self, key: str, path: str | os.PathLike) -> None:
         _check_key(key)
         self._call("put", key, self.client.fput_object, self.bucket, key, str(path))
+
+    def get_tagged(self, key: str) -> tuple[bytes, str]:
+        _check_key(key)
+
+        def read() -> tuple[bytes, str]:
+            resp = self.client.get_object(self.bucket, key)
+            try:
+                return resp.read(), resp.headers.get("ETag", "").strip('"')
+            finally:
+                resp.close()
+                resp.release_conn()
+
+        return self._call("get", key, read)
+
+    def put_if(self, key: str, data: bytes, tag: str | None) -> bool:
+        """S3 conditional writes (`If-None-Match: *`, `If-Match: <etag>`), which AWS S3,
+        MinIO and moto honour. The client's public put_object turns unknown headers into
+        user metadata, so the PUT goes through its request helper (minio 7.2, pinned)."""
+        _check_key(key)
+        cond = {"If-None-Match": "*"} if tag is None else {"If-Match": f'"{tag}"'}
+        headers = {"Content-Type": "application/octet-stream", **cond}
+        try:
+            self.client._put_object(self.bucket, key, data, headers=headers)
+        except self._S3Error as exc:
+            # 412: the condition failed; 409: a concurrent conditional write won; 404:
+            # If-Match on an object that is gone.
+            if exc.code in ("PreconditionFailed", "ConditionalRequestConflict", "NoSuchKey"):
+                return False
+            raise StorageError(f"s3 conditional put {key!r}: {exc}") from exc
+        except Exception as exc:
+            raise StorageError(f"s3 conditional put {key!r}: {exc}") from exc
+        return True
 
 
 def open_store(settings: Settings) -> ObjectStore:

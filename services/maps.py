@@ -11,65 +11,51 @@ from typing import Any
 
 from fastapi import HTTPException
 
+from contracts import mapstore
 from contracts.schemas import PoiCreate, PoiPublic
 from contracts.storage import NotFound, ObjectStore
 from services.common import MapVersions, NotAvailable, mapbundle_module
 
 
 def map_ids(store: ObjectStore) -> list[str]:
-    ids = set()
-    for key in store.list("maps/"):
-        parts = key.split("/")
-        if len(parts) >= 3:
-            ids.add(parts[1])
-    return sorted(ids)
+    return mapstore.map_ids(store)
 
 
 def current_version(store: ObjectStore, map_id: str) -> str | None:
-    return mapbundle_module().current(store, map_id)
+    return mapstore.current(store, map_id)
 
 
 def version_ids(store: ObjectStore, map_id: str) -> list[str]:
-    return mapbundle_module().versions(store, map_id)
+    return mapstore.versions(store, map_id)
 
 
 def summary(store: ObjectStore, map_id: str, version: str) -> dict[str, Any]:
-    mb = mapbundle_module()
     try:
-        return json.loads(store.get_bytes(f"maps/{map_id}/versions/{version}/{mb.STATS}"))
+        return json.loads(mapstore.version_file(store, map_id, version, mapbundle_module().STATS))
     except NotFound:
         return {}
 
 
 def photo_keys(store: ObjectStore, map_id: str) -> list[str]:
-    return list(store.list(f"maps/{map_id}/photos/"))
+    return mapstore.photo_keys(store, map_id)
 
 
 # --- POIs ------------------------------------------------------------------------------
 
-_poi_lock = threading.Lock()
-
-
-def _operator_key(map_id: str) -> str:
-    # Beside the versions, not in one: an operator's POIs survive rebuilds.
-    return f"maps/{map_id}/pois.json"
-
-
 def operator_pois(store: ObjectStore, map_id: str) -> list[PoiPublic]:
-    try:
-        raw = json.loads(store.get_bytes(_operator_key(map_id)))
-    except NotFound:
-        return []
-    return [PoiPublic(**p, source="operator") for p in raw]
+    # Beside the versions, not in one: an operator's POIs survive rebuilds.
+    return [PoiPublic(**p, source="operator") for p in mapstore.read_pois(store, map_id)]
 
 
 def put_operator_poi(store: ObjectStore, map_id: str, poi: PoiCreate) -> PoiPublic:
-    with _poi_lock:
-        pois = {p.id: p for p in operator_pois(store, map_id)}
-        pois[poi.id] = PoiPublic(**poi.model_dump(), source="operator")
-        body = [p.model_dump(mode="json", exclude={"source"}) for p in pois.values()]
-        store.put_bytes(_operator_key(map_id), json.dumps(body, indent=1).encode())
-    return pois[poi.id]
+    """Add or replace one POI; two replicas adding POIs at once both keep theirs."""
+    new = poi.model_dump(mode="json")
+
+    def change(pois: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [p for p in pois if p.get("id") != poi.id] + [new]
+
+    mapstore.update_pois(store, map_id, change)
+    return PoiPublic(**poi.model_dump(), source="operator")
 
 
 def map_pois(versions: MapVersions, map_id: str) -> list[PoiPublic]:

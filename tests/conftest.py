@@ -377,14 +377,14 @@ def svc_unknown_map(svc_stack, svc_built_map, tmp_path_factory) -> dict:
     from shapely.geometry import Point, box, mapping
     from shapely.ops import unary_union
 
-    from pipeline import mapbundle
+    from contracts import mapstore
     from pipeline.navigation import meshfile
     from pipeline.navigation.navmesh import NavMeshParams, build_navmesh
     from pipeline.navigation.views import Views
 
     store = svc_stack.store()
     d = tmp_path_factory.mktemp("unknown-map") / "bundle"
-    mapbundle.fetch(store, svc_built_map["map_id"], None, d)
+    mapstore.fetch(store, svc_built_map["map_id"], None, d)
     fp = json.loads((d / meshfile.FLOORPLAN).read_text())
     boundary, obstacles, walkable = meshfile.load_floorplan_geojson(fp)
     cams = Views.load(d / meshfile.VIEWS).centers[:, [0, 2]]
@@ -410,5 +410,5 @@ def svc_unknown_map(svc_stack, svc_built_map, tmp_path_factory) -> dict:
     src = f"maps/{svc_built_map['map_id']}/photos/"
     for key in store.list(src):  # the instruction photos come from the map's uploads
         store.put_bytes(f"maps/{map_id}/photos/" + key[len(src) :], store.get_bytes(key))
-    mapbundle.publish(store, map_id, d)
+    mapstore.publish(store, map_id, d)
     return {"map": map_id, "unknown": unknown, "floorplan": fp}

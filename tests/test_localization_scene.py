@@ -136,11 +136,11 @@ def _alive(pid: int) -> bool:
 
 
 def test_cli_localize_json(loc_small_bundle, small_scene, tmp_path):
+    from contracts import mapstore
     from contracts.storage import LocalStore
-    from pipeline import mapbundle
 
     home = tmp_path / "home"
-    version = mapbundle.publish(LocalStore(home), "small", loc_small_bundle)
+    version = mapstore.publish(LocalStore(home), "small", loc_small_bundle)
     corrupt = tmp_path / "corrupt.jpg"
     corrupt.write_bytes(b"\xff\xd8\xff not a photo")
     photos = [small_scene / "queries" / "q000_mapping.jpg", small_scene / "queries" / "q003_lighting.jpg",

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contracts import mapstore
 from contracts.storage import LocalStore
 from pipeline import mapbundle, parallel
 from pipeline.mapping import BuildOptions, GrowError, build_map, grow_map
@@ -128,9 +129,9 @@ def test_gcp_alignment_rejects_the_bad_control_point(half_map, small_scene):
 
 def test_bundle_publishes_and_fetches_through_the_store(half_map, tmp_path):
     store = LocalStore(tmp_path / "store")
-    v = mapbundle.publish(store, "lib", half_map.bundle_dir)
-    assert mapbundle.current(store, "lib") == v == "0001"
-    got = mapbundle.load(mapbundle.fetch(store, "lib", v, tmp_path / "fetched"))
+    v = mapstore.publish(store, "lib", half_map.bundle_dir)
+    assert mapstore.current(store, "lib") == v == "0001"
+    got = mapbundle.load(mapstore.fetch(store, "lib", v, tmp_path / "fetched"))
     rec = got.reconstruction()
     assert rec.num_reg_images() == HALF
     assert (

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from contracts import mapstore
 from contracts.storage import LocalStore, NotFound
 from pipeline import mapbundle
 from pipeline.geometry import look_pose
@@ -158,21 +159,21 @@ def _fake_bundle(d, tag: str):
 
 def test_publish_is_atomic_and_versions_increase(tmp_path):
     store = LocalStore(tmp_path / "store")
-    assert mapbundle.current(store, "lib") is None
+    assert mapstore.current(store, "lib") is None
     with pytest.raises(NotFound):
-        mapbundle.fetch(store, "lib", None, tmp_path / "x")
-    v1 = mapbundle.publish(store, "lib", _fake_bundle(tmp_path / "b1", "one"))
+        mapstore.fetch(store, "lib", None, tmp_path / "x")
+    v1 = mapstore.publish(store, "lib", _fake_bundle(tmp_path / "b1", "one"))
     # an upload that died before its manifest: not a version, and its number is skipped
     store.put_bytes("maps/lib/versions/0002/model/images.bin", b"partial")
-    v3 = mapbundle.publish(store, "lib", _fake_bundle(tmp_path / "b3", "three"))
+    v3 = mapstore.publish(store, "lib", _fake_bundle(tmp_path / "b3", "three"))
     assert (v1, v3) == ("0001", "0003")
-    assert mapbundle.versions(store, "lib") == ["0001", "0003"]
-    assert mapbundle.current(store, "lib") == "0003"
-    got = mapbundle.fetch(store, "lib", None, tmp_path / "got")
+    assert mapstore.versions(store, "lib") == ["0001", "0003"]
+    assert mapstore.current(store, "lib") == "0003"
+    got = mapstore.fetch(store, "lib", None, tmp_path / "got")
     assert (got / "model" / "images.bin").read_bytes() == b"model-three"
     b = mapbundle.load(got)
     assert b.manifest["version"] == "0003" and b.metric
-    old = mapbundle.fetch(store, "lib", "0001", tmp_path / "got")  # replaces
+    old = mapstore.fetch(store, "lib", "0001", tmp_path / "got")  # replaces
     assert (old / "model" / "images.bin").read_bytes() == b"model-one"
     with pytest.raises(mapbundle.BundleError):
         mapbundle.load(tmp_path / "b1" / "model")

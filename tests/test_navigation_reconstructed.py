@@ -74,6 +74,7 @@ def test_routes_and_pictures_from_reconstruction(nav_rec_bundle, small_scene):
 def test_cli_route_and_export(loc_small_bundle, small_scene, tmp_path):
     """`indoornav route` and `export --floorplan/--navmesh` on a published version without
     navigation: it is built once into the scratch space."""
+    from contracts import mapstore
     from contracts.storage import LocalStore
     from pipeline import mapbundle
 
@@ -84,7 +85,7 @@ def test_cli_route_and_export(loc_small_bundle, small_scene, tmp_path):
     meta = json.loads(stats.read_text()) if stats.exists() else {}
     stats.write_text(json.dumps({**meta, "metric": True}))
     try:
-        mapbundle.publish(LocalStore(home), "lib", bundle)
+        mapstore.publish(LocalStore(home), "lib", bundle)
     except mapbundle.BundleError as exc:
         pytest.skip(f"the reference bundle is not publishable as a map version: {exc}")
     env = {**os.environ, "INDOORNAV_HOME": str(home)}

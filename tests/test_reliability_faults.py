@@ -28,10 +28,10 @@ import pytest
 import redis
 from conftest import ROOT, VENV_BIN, free_port, stop_proc, wait_port
 
+from contracts import mapstore
 from contracts.queue import JobRecords
 from contracts.settings import DEV_OPERATOR_TOKEN, DEV_UPLOAD_TOKEN
 from contracts.storage import S3Store, StorageError
-from pipeline import mapbundle
 
 pytestmark = pytest.mark.slow
 
@@ -224,8 +224,8 @@ class VersionWatch(threading.Thread):
             # job said it succeeded is seen even when stop follows within one period.
             last = self.stop.is_set()
             try:
-                visible = set(mapbundle.versions(self.store, self.map_id))
-                cur = mapbundle.current(self.store, self.map_id)
+                visible = set(mapstore.versions(self.store, self.map_id))
+                cur = mapstore.current(self.store, self.map_id)
                 if cur is not None:
                     visible.add(cur)
                 for v in visible - self.seen:
@@ -268,7 +268,7 @@ def test_worker_killed_mid_build_job_retried_no_partial_version(faults, small_sc
                for p in killed)  # fmt: skip
     after_kill = _job(faults.base, job_id)
     assert after_kill["state"] == "running" and after_kill["attempts"] == 1
-    assert mapbundle.current(store, "killed") is None
+    assert mapstore.current(store, "killed") is None
 
     faults.start_worker("worker-b")
     done = _wait(faults, job_id, lambda j: j["state"] in ("succeeded", "failed"), 420, "retry")
@@ -280,13 +280,14 @@ def test_worker_killed_mid_build_job_retried_no_partial_version(faults, small_sc
     assert mid["stage"].startswith("build:")
     assert watch.partial == [], watch.partial
     assert watch.reads > 20 and watch.seen == {done["result"]["version"]} == {"0001"}
-    assert mapbundle.versions(store, "killed") == ["0001"]
-    assert mapbundle.current(store, "killed") == "0001"
+    assert mapstore.versions(store, "killed") == ["0001"]
+    assert mapstore.current(store, "killed") == "0001"
 
 
 _SLOW_PUBLISH = """
 import sys, time
 from contracts.storage import S3Store
+from contracts import mapstore
 from pipeline import mapbundle
 
 class Slow(S3Store):  # the real store, each write followed by a pause (a slow link)
@@ -296,7 +297,7 @@ class Slow(S3Store):  # the real store, each write followed by a pause (a slow l
         super().put_bytes(key, data); print(key, flush=True); time.sleep(0.4)
 
 endpoint, map_id, bundle = sys.argv[1:4]
-mapbundle.publish(Slow(endpoint, "test", "test", "faults"), map_id, bundle)
+mapstore.publish(Slow(endpoint, "test", "test", "faults"), map_id, bundle)
 """
 
 
@@ -304,12 +305,12 @@ def test_publish_killed_midway_leaves_no_visible_version(faults, small_scene, tm
     """A process publishing a version is SIGKILLed after a few of its objects: readers
     see no version at all; publishing again makes the next number, whole."""
     store = faults.store()
-    if mapbundle.current(store, "killed") is None:  # run alone: make the map first
+    if mapstore.current(store, "killed") is None:  # run alone: make the map first
         if not any(w.poll() is None for w in faults.workers):
             faults.start_worker("worker-b")
         r = _upload(faults.base, "killed", _photos(small_scene, 0, 14))
         _wait(faults, r.json()["job_id"], lambda j: j["state"] == "succeeded", 420, "build")
-    bundle = mapbundle.fetch(store, "killed", None, tmp_path / "bundle")
+    bundle = mapstore.fetch(store, "killed", None, tmp_path / "bundle")
     watch = VersionWatch(store, "half")
     watch.start()
     pub = subprocess.Popen(
@@ -322,13 +323,13 @@ def test_publish_killed_midway_leaves_no_visible_version(faults, small_scene, tm
     time.sleep(1.0)  # a few more reads by the watcher
     assert all(k.startswith("maps/half/versions/0001/") for k in written), written
     assert len(list(store.list("maps/half/versions/0001/"))) >= 3  # half of it is there
-    assert mapbundle.versions(store, "half") == [] and mapbundle.current(store, "half") is None
-    assert mapbundle.publish(store, "half", bundle) == "0002"  # the retry: a new number
+    assert mapstore.versions(store, "half") == [] and mapstore.current(store, "half") is None
+    assert mapstore.publish(store, "half", bundle) == "0002"  # the retry: a new number
     time.sleep(1.0)
     watch.stop.set()
     watch.join(5)
     assert watch.partial == [], watch.partial
-    assert watch.seen == {"0002"} and mapbundle.versions(store, "half") == ["0002"]
+    assert watch.seen == {"0002"} and mapstore.versions(store, "half") == ["0002"]
 
 
 def test_redis_restart_mid_job_loses_no_job(faults, small_scene):
@@ -359,8 +360,8 @@ def test_redis_restart_mid_job_loses_no_job(faults, small_scene):
                      f"job {job_id}")  # fmt: skip
         assert done["state"] == "succeeded", (done["error"], faults.tail("worker-b"))
         assert done["log"][: len(before[job_id].log)] == before[job_id].log  # history kept
-    assert mapbundle.current(faults.store(), "restart-1") is not None
-    assert mapbundle.current(faults.store(), "restart-2") is not None
+    assert mapstore.current(faults.store(), "restart-1") is not None
+    assert mapstore.current(faults.store(), "restart-2") is not None
     r = httpx.post(f"{faults.base}/v1/jobs/{late.json()['job_id']}/cancel", headers=OP, timeout=30)
     assert r.status_code in (200, 409)  # a small set: cancelled, or already failed/done
 
@@ -414,9 +415,9 @@ def test_version_swap_under_localize_load_fails_no_query(svc_stack, svc_built_ma
 
     store = svc_stack.store()
     bundle = svc_stack.env["INDOORNAV_HOME"] + f"/swap-{uuid.uuid4().hex[:6]}"
-    mapbundle.fetch(store, svc_built_map["map_id"], None, bundle)
+    mapstore.fetch(store, svc_built_map["map_id"], None, bundle)
     m = f"swap-{uuid.uuid4().hex[:6]}"
-    mapbundle.publish(store, m, bundle)
+    mapstore.publish(store, m, bundle)
     qs = json.loads((small_scene / "ground_truth" / "queries.json").read_text())
     photos = [(small_scene / "queries" / q["name"]).read_bytes() for q in qs
               if q["variant"] == "mapping"][:3]  # fmt: skip
@@ -448,7 +449,7 @@ def test_version_swap_under_localize_load_fails_no_query(svc_stack, svc_built_ma
             deadline = time.monotonic() + 240
             while not seen(f"{int(version) - 1:04d}") and time.monotonic() < deadline:
                 time.sleep(0.2)
-            assert mapbundle.publish(store, m, bundle) == version
+            assert mapstore.publish(store, m, bundle) == version
         deadline = time.monotonic() + 240
         while not seen("0003") and time.monotonic() < deadline:
             time.sleep(0.2)

@@ -1,0 +1,496 @@
+"""A map's place in the object store: the one module that knows its keys.
+
+    maps/{map}/versions/{NNNN}/...        one bundle (pipeline/mapbundle.py), manifest last
+    maps/{map}/claims/{NNNN}              who claimed version NNNN (written before it)
+    maps/{map}/CURRENT                    the current version id, moved by compare-and-set
+    maps/{map}/LOCK                       the lease of the job working on the map
+    maps/{map}/photos/{photoset}/{name}   every photo of every accepted photo set
+    maps/{map}/photosets/{photoset}/...   a set's manifest.json (its job message), gcp.csv
+    maps/{map}/jobs/{job}.json            a published job's result (redelivery answers it)
+    maps/{map}/pois.json                  the operators' POIs (outlive versions)
+
+Publishing: a version number is claimed with a create-only write (no two publishers share
+one), every object of the version is written, its manifest after them, and CURRENT moves
+last, by compare-and-set from the version the publisher started from. A reader that sees a
+version id in CURRENT sees all of it; a publisher that finds CURRENT moved learns it
+(`CurrentMoved`) instead of overwriting the other's work.
+
+Jobs on one map never overlap: `MapLock` is a lease in the store (so the command line and
+every worker, on any machine, share it) that its holder renews while it works and that a
+holder which died loses when the lease runs out. Leases compare wall clocks: the machines
+of a deployment must agree on the time within a few seconds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import re
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from contracts.schemas import BuildJobMessage, check_map_id
+from contracts.storage import LocalStore, NotFound, ObjectStore, StorageError
+
+MANIFEST = "manifest.json"  # the bundle's own manifest (pipeline/mapbundle.py), written last
+_VERSION_RE = re.compile(r"^\d{4,}$")
+
+
+class CurrentMoved(StorageError):
+    """CURRENT no longer names the version a publisher started from."""
+
+    def __init__(self, map_id: str, version: str, expected: str | None, found: str | None):
+        super().__init__(
+            f"map {map_id!r}: version {version} was published, but CURRENT moved from "
+            f"{expected} to {found} meanwhile, so it was not made current"
+        )
+        self.version, self.expected, self.found = version, expected, found
+
+
+class MapBusy(StorageError):
+    """Another job holds the map's lock."""
+
+    def __init__(self, map_id: str, holder: dict[str, Any]):
+        left = max(0.0, float(holder.get("expires_at", 0)) - time.time())
+        super().__init__(
+            f"map {map_id!r} is busy: {holder.get('what') or 'a job'} "
+            f"({holder.get('owner')}) holds it, lease {left:.0f} s left"
+        )
+        self.holder = holder
+
+
+class Keys:
+    """Every key of one map."""
+
+    def __init__(self, map_id: str):
+        self.map_id = check_map_id(map_id)
+        self.prefix = f"maps/{self.map_id}/"
+
+    current = property(lambda self: self.prefix + "CURRENT")
+    lock = property(lambda self: self.prefix + "LOCK")
+    versions = property(lambda self: self.prefix + "versions/")
+    claims = property(lambda self: self.prefix + "claims/")
+    photos = property(lambda self: self.prefix + "photos/")
+    pois = property(lambda self: self.prefix + "pois.json")
+
+    def version(self, version: str) -> str:
+        return f"{self.versions}{version}"
+
+    def claim(self, version: str) -> str:
+        return f"{self.claims}{version}"
+
+    def photo(self, photoset_id: str, name: str) -> str:
+        return f"{self.photos}{photoset_id}/{name}"
+
+    def photoset(self, photoset_id: str, name: str) -> str:
+        return f"{self.prefix}photosets/{photoset_id}/{name}"
+
+    def job(self, job_id: str) -> str:
+        return f"{self.prefix}jobs/{job_id}.json"
+
+
+# --- maps and versions -----------------------------------------------------------------
+
+
+def map_ids(store: ObjectStore) -> list[str]:
+    """Every map that has anything in the store."""
+    return sorted({k.split("/")[1] for k in store.list("maps/") if k.count("/") >= 2})
+
+
+def exists(store: ObjectStore, map_id: str) -> bool:
+    return next(iter(store.list(Keys(map_id).prefix)), None) is not None
+
+
+def versions(store: ObjectStore, map_id: str) -> list[str]:
+    """Every complete version of a map (its manifest was written), oldest first."""
+    prefix = Keys(map_id).versions
+    found = set()
+    for key in store.list(prefix):
+        parts = key[len(prefix) :].split("/")
+        if len(parts) == 2 and parts[1] == MANIFEST and _VERSION_RE.match(parts[0]):
+            found.add(parts[0])
+    return sorted(found, key=int)
+
+
+def current(store: ObjectStore, map_id: str) -> str | None:
+    """The current version id of a map, or None if it was never published."""
+    try:
+        return store.get_bytes(Keys(map_id).current).decode().strip() or None
+    except NotFound:
+        return None
+
+
+def version_file(store: ObjectStore, map_id: str, version: str, name: str) -> bytes:
+    """One file of a version's bundle (NotFound if it has none)."""
+    return store.get_bytes(f"{Keys(map_id).version(version)}/{name}")
+
+
+def claim_version(store: ObjectStore, map_id: str, owner: str) -> str:
+    """A version number nobody else has or will get: one past every claimed or uploaded
+    number (an upload that died part-way keeps its number), taken with a create-only write
+    so that two publishers racing for it get two numbers."""
+    k = Keys(map_id)
+    taken = [0]
+    for prefix in (k.claims, k.versions):
+        for key in store.list(prefix):
+            head = key[len(prefix) :].split("/")[0]
+            if _VERSION_RE.match(head):
+                taken.append(int(head))
+    n = max(taken) + 1
+    body = json.dumps({"owner": owner, "at": time.time()}).encode()
+    while not store.put_if(k.claim(f"{n:04d}"), body, None):
+        n += 1
+    return f"{n:04d}"
+
+
+ANY = "any"  # publish(expected=ANY): make the version current unless a newer one is
+
+
+def move_current(store: ObjectStore, map_id: str, version: str, expected: str | None) -> None:
+    """CURRENT := version, by compare-and-set. `expected` is the version the publisher
+    started from (None: the map had none); if CURRENT is no longer that, CurrentMoved.
+    With expected=ANY it moves unless CURRENT already names a newer version."""
+    key = Keys(map_id).current
+    while True:
+        try:
+            raw, tag = store.get_tagged(key)
+            now = raw.decode().strip() or None
+        except NotFound:
+            now, tag = None, None
+        if expected == ANY:
+            if now is not None and int(now) >= int(version):
+                return
+        elif now != expected:
+            raise CurrentMoved(map_id, version, expected, now)
+        if store.put_if(key, version.encode(), tag):
+            return
+        # Someone wrote CURRENT between the read and the write: look again.
+
+
+def publish(
+    store: ObjectStore,
+    map_id: str,
+    bundle_dir: str | os.PathLike,
+    *,
+    expected: str | None = ANY,
+    owner: str = "",
+) -> str:
+    """Upload a bundle as a newly claimed version, then make it current (see
+    `move_current` for `expected`); returns the version id. The manifest goes after every
+    other object, CURRENT after the manifest: a crash part-way leaves an incomplete version
+    nobody points at. On CurrentMoved the version stays, complete but not current."""
+    bundle_dir = Path(bundle_dir)
+    try:
+        manifest = json.loads((bundle_dir / MANIFEST).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"{bundle_dir} is not a map bundle (no {MANIFEST})") from None
+    version = claim_version(store, map_id, owner or f"publish-{uuid.uuid4().hex[:8]}")
+    vprefix = Keys(map_id).version(version)
+    for p in sorted(bundle_dir.rglob("*")):
+        rel = p.relative_to(bundle_dir).as_posix()
+        if p.is_file() and rel != MANIFEST:
+            store.put_file(f"{vprefix}/{rel}", p)
+    manifest = {**manifest, "map_id": map_id, "version": version}
+    store.put_bytes(f"{vprefix}/{MANIFEST}", json.dumps(manifest, indent=2).encode())
+    move_current(store, map_id, version, expected)
+    return version
+
+
+def fetch(store: ObjectStore, map_id: str, version: str | None, dest: str | os.PathLike) -> Path:
+    """Download a version (None: the current one) into `dest` (created; replaced if it
+    exists) and return it. The download goes to a sibling temp dir first."""
+    version = version or current(store, map_id)
+    if version is None:
+        raise NotFound(f"map {map_id!r} has no published version")
+    vprefix = Keys(map_id).version(version)
+    if not store.exists(f"{vprefix}/{MANIFEST}"):
+        raise NotFound(f"map {map_id!r} has no complete version {version}")
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}."))
+    try:
+        store.get_dir(vprefix, tmp)
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.replace(tmp, dest)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dest
+
+
+def local_bundle(store: ObjectStore, map_id: str, version: str) -> Path | None:
+    """The version's bundle directory itself when the store is a local directory (None
+    for a remote store: fetch it); NotFound when that version is not complete."""
+    if not isinstance(store, LocalStore):
+        return None
+    path = store.path(Keys(map_id).version(version))
+    if not (path / MANIFEST).is_file():
+        raise NotFound(f"map {map_id!r} has no complete version {version}")
+    return path
+
+
+def delete_map(store: ObjectStore, map_id: str) -> int:
+    """Every object of a map, CURRENT first (from then on nobody serves it); the count."""
+    k = Keys(map_id)
+    store.delete(k.current)
+    keys = list(store.list(k.prefix))
+    for key in keys:
+        store.delete(key)
+    return len(keys) + 1
+
+
+# --- photos and photo sets -------------------------------------------------------------
+
+
+def photo_keys(store: ObjectStore, map_id: str) -> list[str]:
+    return list(store.list(Keys(map_id).photos))
+
+
+def photoset_of(key: str) -> str:
+    """The photo set a photo key belongs to."""
+    return key.split("/")[3]
+
+
+def photo_index(store: ObjectStore, map_id: str) -> dict[str, str]:
+    """A map photo's key by its name as uploaded (later photo sets win)."""
+    return {PurePosixPath(k).name: k for k in photo_keys(store, map_id)}  # sorted keys
+
+
+def new_photoset_id() -> str:
+    return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
+
+
+@dataclass(frozen=True)
+class Photo:
+    """A photo to store: its name in the map and a way to read its bytes."""
+
+    name: str
+    read: Callable[[], bytes]
+
+
+def accept_photoset(
+    store: ObjectStore,
+    map_id: str,
+    mode: str,
+    photos: Iterable[Photo],
+    *,
+    gcp: bytes | None = None,
+    refused: list[dict[str, Any]] | None = None,
+    job_id: str | None = None,
+) -> BuildJobMessage:
+    """Store a photo set whole, then its manifest (the job's message), and return that
+    message: what the API does before it acknowledges an upload, and the command line
+    before it builds. If the store fails part-way, what was written is removed again
+    (best effort) and the error propagates: nothing half-stored is acknowledged."""
+    k, photoset_id = Keys(map_id), new_photoset_id()
+    stored: list[str] = []
+    try:
+        keys = []
+        for photo in photos:
+            keys.append(k.photo(photoset_id, photo.name))
+            store.put_bytes(keys[-1], photo.read())
+            stored.append(keys[-1])
+        gcp_key = None
+        if gcp is not None:
+            gcp_key = k.photoset(photoset_id, "gcp.csv")
+            store.put_bytes(gcp_key, gcp)
+            stored.append(gcp_key)
+        msg = BuildJobMessage(
+            job_id=job_id or uuid.uuid4().hex,
+            map_id=map_id,
+            mode=mode,
+            photoset_id=photoset_id,
+            photo_keys=keys,
+            gcp_key=gcp_key,
+            refused=refused or [],
+        )
+        body = {**msg.model_dump(mode="json"), "uploaded_at": time.time()}
+        stored.append(k.photoset(photoset_id, "manifest.json"))
+        store.put_bytes(stored[-1], json.dumps(body).encode())
+        return msg
+    except BaseException:
+        forget(store, stored)
+        raise
+
+
+def forget_photoset(store: ObjectStore, msg: BuildJobMessage) -> None:
+    """Take back a stored photo set whose job could not be queued (best effort)."""
+    k = Keys(msg.map_id)
+    extra = [msg.gcp_key] if msg.gcp_key else []
+    forget(store, [*msg.photo_keys, *extra, k.photoset(msg.photoset_id, "manifest.json")])
+
+
+def forget(store: ObjectStore, keys: list[str]) -> None:
+    """Best effort: remove what a refused upload had stored (the store may be down)."""
+    for key in reversed(keys):
+        try:
+            store.delete(key)
+        except StorageError:
+            return
+
+
+# --- published jobs and POIs -----------------------------------------------------------
+
+
+def published_job(store: ObjectStore, map_id: str, job_id: str) -> dict[str, Any] | None:
+    try:
+        return json.loads(store.get_bytes(Keys(map_id).job(job_id)))
+    except NotFound:
+        return None
+
+
+def record_published_job(
+    store: ObjectStore, map_id: str, job_id: str, result: dict[str, Any]
+) -> None:
+    store.put_bytes(Keys(map_id).job(job_id), json.dumps(result, default=str).encode())
+
+
+def read_pois(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
+    """The operators' POIs as stored (a list of dicts; [] when there are none)."""
+    try:
+        raw = json.loads(store.get_bytes(Keys(map_id).pois))
+    except NotFound:
+        return []
+    return raw if isinstance(raw, list) else []
+
+
+def update_pois(
+    store: ObjectStore,
+    map_id: str,
+    change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]],
+) -> list[dict[str, Any]]:
+    """Read, change and write the POIs by compare-and-set, again if another writer came
+    in between: concurrent writers never lose each other's POIs."""
+    key = Keys(map_id).pois
+    while True:
+        try:
+            raw, tag = store.get_tagged(key)
+            pois = json.loads(raw)
+        except NotFound:
+            pois, tag = [], None
+        new = change(pois if isinstance(pois, list) else [])
+        if store.put_if(key, json.dumps(new, indent=1).encode(), tag):
+            return new
+
+
+# --- the map's lock --------------------------------------------------------------------
+
+
+class MapLock:
+    """A lease on one map, held by one job at a time, kept in the store.
+
+    `acquire()` takes it if it is free, released, or its lease ran out (a holder that died
+    loses it), and raises MapBusy otherwise. While held, a thread renews it every third of
+    the lease; `lost` says whether someone took it over meanwhile (the holder stalled for a
+    whole lease), which publishing by compare-and-set still catches.
+    """
+
+    def __init__(
+        self, store: ObjectStore, map_id: str, owner: str, what: str = "", lease_s: float = 60.0
+    ):
+        self.store, self.map_id, self.owner, self.what = store, map_id, owner, what
+        self.key, self.lease_s = Keys(map_id).lock, lease_s
+        self.lost = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _record(self, expires_at: float) -> bytes:
+        return json.dumps(
+            {"owner": self.owner, "what": self.what, "expires_at": expires_at}
+        ).encode()
+
+    def _read(self) -> tuple[dict[str, Any], str | None]:
+        try:
+            raw, tag = self.store.get_tagged(self.key)
+        except NotFound:
+            return {}, None
+        try:
+            return json.loads(raw), tag
+        except ValueError:
+            return {}, tag  # unreadable: treated as free
+
+    def holder(self) -> dict[str, Any] | None:
+        """Who holds the lease now (None: nobody)."""
+        rec, _ = self._read()
+        if rec.get("owner") and float(rec.get("expires_at", 0)) > time.time():
+            return rec
+        return None
+
+    def try_acquire(self) -> bool:
+        for _ in range(5):  # a few rounds of losing a race to a write in between
+            rec, tag = self._read()
+            held = rec.get("owner") and float(rec.get("expires_at", 0)) > time.time()
+            if held and rec.get("owner") != self.owner:
+                return False
+            if self.store.put_if(self.key, self._record(time.time() + self.lease_s), tag):
+                self.lost = False
+                self._start_renewing()
+                return True
+        return False
+
+    def acquire(self) -> MapLock:
+        if not self.try_acquire():
+            raise MapBusy(self.map_id, self.holder() or {})
+        return self
+
+    def wait(self, timeout_s: float, on_wait: Callable[[MapBusy], None] | None = None) -> MapLock:
+        """acquire(), waiting up to `timeout_s` for the holder to finish."""
+        deadline, told = time.monotonic() + timeout_s, False
+        while True:
+            try:
+                return self.acquire()
+            except MapBusy as busy:
+                if time.monotonic() > deadline:
+                    raise
+                if on_wait is not None and not told:
+                    on_wait(busy)
+                    told = True
+            time.sleep(min(2.0, self.lease_s / 10))
+
+    def renew(self) -> bool:
+        rec, tag = self._read()
+        if rec.get("owner") != self.owner or float(rec.get("expires_at", 0)) < time.time():
+            self.lost = True
+            return False
+        if not self.store.put_if(self.key, self._record(time.time() + self.lease_s), tag):
+            self.lost = True
+        return not self.lost
+
+    def _start_renewing(self) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            return
+        self._stop.clear()
+
+        def loop() -> None:
+            while not self._stop.wait(self.lease_s / 3):
+                with contextlib.suppress(StorageError):  # the next round tries again
+                    if not self.renew():
+                        return
+
+        self._thread = threading.Thread(target=loop, name=f"lease-{self.map_id}", daemon=True)
+        self._thread.start()
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        rec, tag = self._read()
+        if rec.get("owner") == self.owner:
+            # An expired record, by compare-and-set: a new holder's lease is never undone.
+            with contextlib.suppress(StorageError):
+                self.store.put_if(self.key, self._record(0.0), tag)
+
+    def __enter__(self) -> MapLock:
+        return self.acquire()
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()
