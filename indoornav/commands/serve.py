@@ -39,7 +39,7 @@ from typing import IO, Any
 # (a build: minutes), so it is killed after its grace: the task's message was not
 # acknowledged (acks are late) and goes to the next worker, which reuses the finished steps.
 GRACEFUL_S = 2.0
-STOP_GRACE_S = {"worker": 4.0, "redis-server": 2.0}
+STOP_GRACE_S = {"worker": 3.0, "redis-server": 1.5}
 DEFAULT_GRACE_S = 2.0
 DESCENDANTS_GRACE_S = 1.0
 
@@ -108,11 +108,14 @@ def exit_on_termination() -> None:
     `Embedded.stop`) run: by default they end it at once and orphan its children. SIGINT
     already raises KeyboardInterrupt. uvicorn's Server.run takes these signals over while
     it runs and, once shut down, raises the one it caught again with the handler found
-    before it: this one. Main thread only (elsewhere signals cannot be handled)."""
+    before it: this one. Called again after the services are imported: pycolmap's
+    logging installs a C handler that aborts on SIGTERM, unseen by Python (getsignal
+    still names this one), which `signal.signal` replaces. A handler someone set on
+    purpose (SIG_IGN under nohup, another function) is left. Main thread only."""
     if threading.current_thread() is not threading.main_thread():
         return
     for sig in (signal.SIGTERM, signal.SIGHUP):
-        if signal.getsignal(sig) in (signal.SIG_DFL, None):
+        if signal.getsignal(sig) in (signal.SIG_DFL, None, _exit_on_signal):
             signal.signal(sig, _exit_on_signal)
 
 
@@ -280,6 +283,7 @@ def make_server(host: str, port: int):
         create_app(), host=host, port=port, log_level="warning",
         timeout_graceful_shutdown=GRACEFUL_S,
     )  # fmt: skip
+    exit_on_termination()  # again: importing the services (pycolmap) took SIGTERM over
     return uvicorn.Server(config)
 
 
