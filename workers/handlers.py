@@ -1,5 +1,11 @@
 """Plain job handlers: fetch the photos, build or grow the map, build its navigation,
-publish the version. Called by workers.tasks; tests may call them directly.
+publish the version. The one orchestration of a map build: workers.tasks calls it for
+queued jobs, `indoornav build`/`grow` in process (with records that print), tests directly.
+
+Jobs on one map never overlap: a handler holds the map's lease (contracts.mapstore.MapLock)
+from before it reads CURRENT until it has published. A grow publishes by compare-and-set
+from the version it grew; if CURRENT moved anyway (its lease ran out while it stalled),
+it grows again onto the new version instead of dropping the other job's photos.
 
 Every step is idempotent so that a retried or redelivered job is safe:
 - the job's scratch directory is keyed by job id; a photo already downloaded is kept;
@@ -13,18 +19,21 @@ when it is running; it never publishes.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
-from collections.abc import Callable
-from dataclasses import dataclass
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 from typing import Any
 
+from contracts import mapstore
 from contracts.queue import JobRecords
 from contracts.schemas import BuildJobMessage, NavigationJobMessage
 from contracts.settings import Settings
-from contracts.storage import NotFound, ObjectStore, open_store
+from contracts.storage import ObjectStore, open_store
 
 
 class JobFailed(Exception):
@@ -83,8 +92,29 @@ def _marker(work: Path, step: str) -> Path:
     return work / f"{step}.done"
 
 
-def _published_key(map_id: str, job_id: str) -> str:
-    return f"maps/{map_id}/jobs/{job_id}.json"
+# How long a job's lease on its map lasts without renewal, and how often a rebased grow
+# may find CURRENT moved again before it gives up.
+LEASE_S = 60.0
+MAX_REBASES = 3
+
+
+@contextlib.contextmanager
+def map_lease(
+    store: ObjectStore, map_id: str, ctx: JobContext, what: str, wait_s: float = 0.0
+) -> Iterator[mapstore.MapLock]:
+    """The map's lease for the job, held while the body runs. Busy: MapBusy at once
+    (a worker requeues the job) or after waiting up to `wait_s` (the command line)."""
+    owner = f"{ctx.job_id}/{uuid.uuid4().hex[:8]}"  # a redelivered copy is another owner
+    lock = mapstore.MapLock(store, map_id, owner, what=f"{what} {ctx.job_id}", lease_s=LEASE_S)
+
+    def told(busy: mapstore.MapBusy) -> None:
+        ctx.log(f"waiting: {busy}")
+
+    lock.wait(wait_s, told) if wait_s > 0 else lock.acquire()
+    try:
+        yield lock
+    finally:
+        lock.release()
 
 
 def check_photo(data: bytes, max_pixels: int = 60_000_000) -> str | None:
@@ -146,14 +176,6 @@ def _mapping():
     return mapping
 
 
-def _mapbundle():
-    try:
-        from pipeline import mapbundle
-    except ImportError as exc:
-        raise JobFailed(f"map publication is not available in this version ({exc})") from None
-    return mapbundle
-
-
 def _navigation_builder():
     """pipeline.navigation's build function, or None when this version has none."""
     try:
@@ -200,44 +222,59 @@ def _navigation_step(bundle: Path, work: Path, ctx: JobContext, lo: float, hi: f
 
 
 def _publish(
-    store: ObjectStore, map_id: str, bundle: Path, ctx: JobContext, result: dict[str, Any]
+    store: ObjectStore,
+    map_id: str,
+    bundle: Path,
+    ctx: JobContext,
+    result: dict[str, Any],
+    expected: str | None = mapstore.ANY,
 ) -> dict[str, Any]:
-    mapbundle = _mapbundle()
+    """Publish the bundle; CURRENT moves from `expected` (CurrentMoved if it is not)."""
     ctx.check_cancelled("publishing")
     # A redelivered copy of this job (its first worker outlived the visibility timeout)
     # may have published meanwhile: then this one only repeats its answer.
-    done = _already_published(store, map_id, ctx.job_id)
+    done = mapstore.published_job(store, map_id, ctx.job_id)
     if done is not None:
         ctx.log(f"version {done.get('version')} already published by another attempt")
         return done
     ctx.stage("publish", 0.96, "publishing the map version")
-    version = mapbundle.publish(store, map_id, bundle)
+    version = mapstore.publish(store, map_id, bundle, expected=expected, owner=ctx.job_id)
     result = {**result, "map_id": map_id, "version": version}
     # Written after the version: from here on a redelivered message only repeats this answer.
-    store.put_bytes(_published_key(map_id, ctx.job_id), json.dumps(result, default=str).encode())
+    mapstore.record_published_job(store, map_id, ctx.job_id, result)
     ctx.stage("publish", 0.99, f"published {map_id} version {version}")
     return result
 
 
-def _already_published(store: ObjectStore, map_id: str, job_id: str) -> dict[str, Any] | None:
-    try:
-        return json.loads(store.get_bytes(_published_key(map_id, job_id)))
-    except NotFound:
-        return None
-
-
-def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict[str, Any]:
-    """A build (first photo set, or a rebuild) or a grow (a later set) job."""
+def run_build(
+    msg: BuildJobMessage,
+    ctx: JobContext,
+    settings: Settings,
+    *,
+    options: Any = None,
+    wait_s: float = 0.0,
+) -> dict[str, Any]:
+    """A build (first photo set, or a rebuild) or a grow (a later set) job. `options`:
+    pipeline.mapping.BuildOptions (the defaults when None); `wait_s`: how long to wait
+    for another job's lease on the map (0: MapBusy at once, for the queue to retry)."""
     store = open_store(settings)
     ctx.check_cancelled("starting")
+    done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+    if done is None:
+        with map_lease(store, msg.map_id, ctx, f"{msg.mode} job", wait_s):
+            done = mapstore.published_job(store, msg.map_id, ctx.job_id)  # while we waited
+            if done is None:
+                return _run_build_locked(msg, ctx, settings, store, options)
+    ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
+    ctx.records.succeed(ctx.job_id, done)
+    return done
+
+
+def _run_build_locked(
+    msg: BuildJobMessage, ctx: JobContext, settings: Settings, store: ObjectStore, options: Any
+) -> dict[str, Any]:
     attempt = ctx.records.start(ctx.job_id)
     ctx.log(f"attempt {attempt}: {msg.mode} of map {msg.map_id} from photo set {msg.photoset_id}")
-    done = _already_published(store, msg.map_id, ctx.job_id)
-    if done is not None:
-        ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
-        ctx.records.succeed(ctx.job_id, done)
-        return done
-
     mapping = _mapping()
     work = settings.scratch / "jobs" / ctx.job_id
     photos, skipped = fetch_photos(
@@ -257,33 +294,44 @@ def run_build(msg: BuildJobMessage, ctx: JobContext, settings: Settings) -> dict
         store.get_file(msg.gcp_key, gcp)
 
     bundle = work / "bundle"
-    done_build = _marker(work, "build")
-    ctx.check_cancelled("the build")
-    if done_build.exists():
-        summary = json.loads(done_build.read_text())
-        ctx.stage("build", 0.8, "map already built by an earlier attempt")
-    else:
-        shutil.rmtree(bundle, ignore_errors=True)
-        if msg.mode == "build":
-            summary = _build(mapping, photos, gcp, bundle, msg, ctx)
+    for _ in range(MAX_REBASES + 1):
+        done_build = _marker(work, "build")
+        ctx.check_cancelled("the build")
+        if done_build.exists():
+            summary = json.loads(done_build.read_text())
+            ctx.stage("build", 0.8, "map already built by an earlier attempt")
         else:
-            summary = _grow(mapping, store, photos, gcp, bundle, work, msg, ctx)
-        done_build.write_text(json.dumps(summary, default=str))
+            shutil.rmtree(bundle, ignore_errors=True)
+            if msg.mode == "build":
+                summary = _build(mapping, photos, gcp, bundle, ctx, options)
+            else:
+                summary = _grow(mapping, store, photos, gcp, bundle, work, msg, ctx, options)
+            done_build.write_text(json.dumps(summary, default=str))
 
-    ctx.check_cancelled("the navigation")
-    nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
-    result = {
-        "mode": msg.mode,
-        "photoset_id": msg.photoset_id,
-        "photos_given": len(msg.photo_keys),
-        "photos_skipped": skipped,
-        "summary": summary,
-        "navigation": nav,
-    }
-    result = _publish(store, msg.map_id, bundle, ctx, result)
-    ctx.records.succeed(ctx.job_id, result)
-    shutil.rmtree(work, ignore_errors=True)
-    return result
+        ctx.check_cancelled("the navigation")
+        nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
+        result = {
+            "mode": msg.mode,
+            "photoset_id": msg.photoset_id,
+            "photos_given": len(msg.photo_keys),
+            "photos_skipped": skipped,
+            "summary": summary,
+            "navigation": nav,
+        }
+        # A build replaces the map (CURRENT moves unless a newer version is current);
+        # a grow must land on the version it grew, or grow again.
+        expected = summary.get("grown_from") if msg.mode == "grow" else mapstore.ANY
+        try:
+            result = _publish(store, msg.map_id, bundle, ctx, result, expected)
+        except mapstore.CurrentMoved as moved:
+            ctx.log(f"{moved}; growing again onto version {moved.found}")
+            for step in ("build", "navigation"):
+                _marker(work, step).unlink(missing_ok=True)
+            continue
+        ctx.records.succeed(ctx.job_id, result)
+        shutil.rmtree(work, ignore_errors=True)
+        return result
+    raise JobFailed(f"CURRENT of map {msg.map_id!r} kept moving: gave up after rebasing")
 
 
 # Share of a build's time each stage of pipeline.mapping takes (measured on the small
@@ -328,11 +376,12 @@ class StageProgress:
             self.ctx.stage(f"{self.job_stage}:{stage}", self.lo + (self.hi - self.lo) * frac, line)
 
 
-def _build(mapping, photos, gcp, bundle, msg, ctx) -> dict[str, Any]:
+def _build(mapping, photos, gcp, bundle, ctx, options) -> dict[str, Any]:
     ctx.stage("build", 0.08, f"building map from {len(photos)} photos")
+    progress = StageProgress(ctx, "build", 0.08, 0.8)
     try:
         summary = mapping.build_map(
-            photos, bundle, gcp=gcp, progress=StageProgress(ctx, "build", 0.08, 0.8)
+            photos, bundle, gcp=gcp, options=options or mapping.BuildOptions(), progress=progress
         )
     except ValueError as exc:  # BuildError, GCPError: the photos cannot make a map
         raise JobFailed(f"build failed: {exc}") from exc
@@ -349,21 +398,24 @@ def _build(mapping, photos, gcp, bundle, msg, ctx) -> dict[str, Any]:
     return out
 
 
-def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx) -> dict[str, Any]:
-    mapbundle = _mapbundle()
-    base_version = mapbundle.current(store, msg.map_id)
+def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx, options) -> dict[str, Any]:
+    from pipeline.mapping.grow import GrowOptions
+
+    base_version = mapstore.current(store, msg.map_id)
     if base_version is None:
         raise JobFailed(f"map {msg.map_id!r} has no published version to grow")
     base = work / f"base-{base_version}"
     if not _marker(work, f"fetch-{base_version}").exists():
         shutil.rmtree(base, ignore_errors=True)
-        mapbundle.fetch(store, msg.map_id, base_version, base)
+        mapstore.fetch(store, msg.map_id, base_version, base)
         _marker(work, f"fetch-{base_version}").touch()
     ctx.stage("grow", 0.1, f"growing version {base_version} with {len(photos)} photos")
+    grow_options = GrowOptions() if options is None else replace(GrowOptions(), build=options)
     try:
         summary = mapping.grow_map(
-            base, photos, bundle, gcp=gcp, progress=StageProgress(ctx, "grow", 0.1, 0.8)
-        )
+            base, photos, bundle, gcp=gcp, options=grow_options,
+            progress=StageProgress(ctx, "grow", 0.1, 0.8),
+        )  # fmt: skip
     except ValueError as exc:  # GrowError, GCPError
         raise JobFailed(f"grow failed: {exc}") from exc
     return {"grown_from": base_version, **_summary_dict(summary)}
@@ -375,27 +427,46 @@ def run_navigation(
     """Rebuild the navigation artefacts of a version and publish the result as a new one."""
     store = open_store(settings)
     ctx.check_cancelled("starting")
+    done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+    if done is None:
+        if _navigation_builder() is None:
+            raise JobFailed("navigation is not available in this version")
+        with map_lease(store, msg.map_id, ctx, "navigation job"):
+            done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+            if done is None:
+                return _run_navigation_locked(msg, ctx, settings, store)
+    ctx.records.succeed(ctx.job_id, done)
+    return done
+
+
+def _run_navigation_locked(
+    msg: NavigationJobMessage, ctx: JobContext, settings: Settings, store: ObjectStore
+) -> dict[str, Any]:
     attempt = ctx.records.start(ctx.job_id)
     ctx.log(f"attempt {attempt}: navigation of map {msg.map_id}")
-    done = _already_published(store, msg.map_id, ctx.job_id)
-    if done is not None:
-        ctx.records.succeed(ctx.job_id, done)
-        return done
-    if _navigation_builder() is None:
-        raise JobFailed("navigation is not available in this version")
-    mapbundle = _mapbundle()
-    version = msg.version or mapbundle.current(store, msg.map_id)
-    if version is None:
-        raise JobFailed(f"map {msg.map_id!r} has no published version")
     work = settings.scratch / "jobs" / ctx.job_id
     bundle = work / "bundle"
-    if not _marker(work, "fetch").exists():
-        shutil.rmtree(bundle, ignore_errors=True)
-        ctx.stage("fetch", 0.05, f"fetching version {version}")
-        mapbundle.fetch(store, msg.map_id, version, bundle)
-        _marker(work, "fetch").touch()
-    nav = _navigation_step(bundle, work, ctx, 0.1, 0.9)
-    result = _publish(store, msg.map_id, bundle, ctx, {"from_version": version, "navigation": nav})
-    ctx.records.succeed(ctx.job_id, result)
-    shutil.rmtree(work, ignore_errors=True)
-    return result
+    for _ in range(MAX_REBASES + 1):
+        version = msg.version or mapstore.current(store, msg.map_id)
+        if version is None:
+            raise JobFailed(f"map {msg.map_id!r} has no published version")
+        if not _marker(work, f"fetch-{version}").exists():
+            shutil.rmtree(bundle, ignore_errors=True)
+            ctx.stage("fetch", 0.05, f"fetching version {version}")
+            mapstore.fetch(store, msg.map_id, version, bundle)
+            _marker(work, "navigation").unlink(missing_ok=True)
+            _marker(work, f"fetch-{version}").touch()
+        nav = _navigation_step(bundle, work, ctx, 0.1, 0.9)
+        result = {"from_version": version, "navigation": nav}
+        try:
+            # From the version it was built on: never roll a newer version back.
+            result = _publish(store, msg.map_id, bundle, ctx, result, expected=version)
+        except mapstore.CurrentMoved as moved:
+            if msg.version is not None:
+                raise JobFailed(str(moved)) from None
+            ctx.log(f"{moved}; building the navigation of version {moved.found}")
+            continue
+        ctx.records.succeed(ctx.job_id, result)
+        shutil.rmtree(work, ignore_errors=True)
+        return result
+    raise JobFailed(f"CURRENT of map {msg.map_id!r} kept moving: gave up after rebasing")

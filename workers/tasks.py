@@ -3,6 +3,10 @@
 Retries: only failures that may go away (the store or Redis unreachable) are retried, with
 a back-off; a bad message or a pipeline error fails the job at once with its reason. Every
 handler step is idempotent, so a retry or a redelivery (acks are late) redoes no harm.
+
+A job whose map another job holds (contracts.mapstore.MapBusy) goes back on the queue and
+is tried again a few seconds later, for as long as it takes: the worker meanwhile serves
+other maps' jobs. Those waits do not count as failed attempts.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import redis
 from celery import Celery, Task
 from pydantic import BaseModel, ValidationError
 
+from contracts.mapstore import MapBusy
 from contracts.queue import (
     TASK_BUILD,
     TASK_GROW,
@@ -32,7 +37,17 @@ TRANSIENT = (StorageError, redis.ConnectionError, redis.TimeoutError, QueueUnava
 MAX_RETRIES = 3
 
 
-def _run(task: Task, message: dict[str, Any], schema: type[BaseModel], handler) -> None:
+BUSY_RETRY_S = 3
+
+
+def _run(
+    task: Task,
+    message: dict[str, Any],
+    schema: type[BaseModel],
+    handler,
+    failures: int,
+    waited: bool,
+) -> None:
     settings = get_settings()
     records = JobRecords.from_settings(settings)
     job_id = str(message.get("job_id") or task.request.id)
@@ -50,11 +65,17 @@ def _run(task: Task, message: dict[str, Any], schema: type[BaseModel], handler) 
         log.info("job %s cancelled", job_id)
     except handlers.JobFailed as exc:
         records.fail(job_id, str(exc))
+    except MapBusy as exc:
+        if not waited:
+            ctx.log(f"waiting: {exc}")
+        again = {"args": [message], "kwargs": {"failures": failures, "waited": True}}
+        raise task.retry(**again, countdown=BUSY_RETRY_S, max_retries=None) from exc
     except TRANSIENT as exc:
-        if task.request.retries < MAX_RETRIES:
-            countdown = 2 ** (task.request.retries + 1)
-            ctx.log(f"attempt {task.request.retries + 1} hit {exc!r}; retrying in {countdown} s")
-            raise task.retry(exc=exc, countdown=countdown) from exc
+        if failures < MAX_RETRIES:
+            countdown = 2 ** (failures + 1)
+            ctx.log(f"attempt {failures + 1} hit {exc!r}; retrying in {countdown} s")
+            again = {"args": [message], "kwargs": {"failures": failures + 1, "waited": waited}}
+            raise task.retry(exc=exc, **again, countdown=countdown, max_retries=None) from exc
         records.fail(job_id, f"gave up after {MAX_RETRIES + 1} attempts: {exc}")
     except Exception as exc:
         log.exception("job %s failed", job_id)
@@ -63,13 +84,15 @@ def _run(task: Task, message: dict[str, Any], schema: type[BaseModel], handler) 
 
 def register(app: Celery) -> None:
     @app.task(name=TASK_BUILD, bind=True, acks_late=True, max_retries=MAX_RETRIES)
-    def build_map(self: Task, message: dict[str, Any]) -> None:
-        _run(self, message, BuildJobMessage, handlers.run_build)
+    def build_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
+        _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
 
     @app.task(name=TASK_GROW, bind=True, acks_late=True, max_retries=MAX_RETRIES)
-    def grow_map(self: Task, message: dict[str, Any]) -> None:
-        _run(self, message, BuildJobMessage, handlers.run_build)
+    def grow_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
+        _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
 
     @app.task(name=TASK_NAVIGATION, bind=True, acks_late=True, max_retries=MAX_RETRIES)
-    def build_navigation(self: Task, message: dict[str, Any]) -> None:
-        _run(self, message, NavigationJobMessage, handlers.run_navigation)
+    def build_navigation(
+        self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False
+    ):
+        _run(self, message, NavigationJobMessage, handlers.run_navigation, failures, waited)

@@ -1,16 +1,18 @@
 """`indoornav build PHOTOS_DIR --map ID [--gcp FILE] [--window N]`: build and publish a map.
 
-The bundle is built in the scratch space, then published to the object store the settings
-name (a local directory under INDOORNAV_HOME by default). With RAY_ADDRESS set the parallel
-steps run on that Ray cluster; without it a local Ray starts.
+The same job as an upload through the API, run in this process: the photos are stored as a
+photo set of the map (where route instructions read their photos), then the worker's own
+handler (workers/handlers.py) builds the map and its navigation in the scratch space and
+publishes the version to the object store the settings name (a local directory under
+INDOORNAV_HOME by default), holding the map's lease so that no queued job runs on the map
+meanwhile. With RAY_ADDRESS set the parallel steps run on that Ray cluster; without it a
+local Ray starts.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import sys
-import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -72,28 +74,82 @@ def build_options(args):
     return replace(o, pairs=pairs, features=feats, camera=camera)
 
 
-class StderrProgress:
-    """One tqdm bar per stage, on stderr (stdout stays clean for --json)."""
+class ConsoleRecords:
+    """The job records of a job run by the command line: progress as one bar on stderr
+    (stdout stays clean for --json), log lines above it. Nothing is kept."""
 
     def __init__(self):
         self.bar = None
-        self.stage = None
 
-    def __call__(self, stage: str, done: int, total: int) -> None:
+    def _bar(self):
         from tqdm import tqdm
 
-        if stage != self.stage or (total and self.bar is not None and self.bar.total != total):
-            self.close()
-            self.stage = stage
-            self.bar = tqdm(total=total or None, desc=stage, file=sys.stderr, leave=True)
-        if self.bar is not None and total:
-            self.bar.n = done
-            self.bar.refresh()
+        if self.bar is None:
+            fmt = "{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]"
+            self.bar = tqdm(total=1.0, file=sys.stderr, bar_format=fmt, desc="job")
+        return self.bar
+
+    def log(self, job_id: str, line: str) -> None:
+        self._bar().write(line, file=sys.stderr)
+
+    def start(self, job_id: str) -> int:
+        return 1
+
+    def progress(self, job_id: str, stage: str, progress: float, line: str | None = None) -> None:
+        bar = self._bar()
+        bar.set_description_str(stage, refresh=False)
+        bar.n = min(1.0, max(0.0, progress))
+        bar.refresh()
+        if line:
+            self.log(job_id, line)
+
+    def succeed(self, job_id: str, result: dict) -> None:
+        self.close()
+
+    def is_cancelled(self, job_id: str) -> bool:
+        return False  # Ctrl-C stops the command itself
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+def run_job(mode: str, map_id: str, args, wait_s: float = 3600.0) -> dict:
+    """Store the photo set, then run the build or grow job on it as a worker would; the
+    result as the job records it, with the summary's fields at the top level."""
+    from contracts import mapstore
+    from contracts.settings import get_settings
+    from contracts.storage import open_store
+    from indoornav.cli import UserError
+    from pipeline.mapping.build import BuildError, resolve_photos
+    from workers.handlers import JobContext, JobFailed, run_build
+
+    options = build_options(args)
+    settings = get_settings()
+    store = open_store(settings)
+    if mode == "grow" and mapstore.current(store, map_id) is None:
+        raise UserError(f"map {map_id!r} has no published version (build it first)")
+    try:
+        photos = resolve_photos(args.photos_dir)
+    except BuildError as exc:
+        raise UserError(str(exc)) from None
+    gcp = Path(args.gcp).read_bytes() if args.gcp else None
+    msg = mapstore.accept_photoset(
+        store, map_id, mode, [mapstore.Photo(n, Path(p).read_bytes) for n, p in photos], gcp=gcp
+    )
+    records = ConsoleRecords()
+    try:
+        result = run_build(msg, JobContext(records, msg.job_id), settings, options=options,
+                           wait_s=wait_s)  # fmt: skip
+    except (JobFailed, mapstore.MapBusy) as exc:
+        raise UserError(str(exc)) from None
+    finally:
+        records.close()
+    out = {"map_id": map_id, "version": result["version"], **result["summary"]}
+    out["navigation"] = result.get("navigation")
+    out.pop("bundle_dir", None)
+    return out
 
 
 def print_summary(summary: dict, as_json: bool) -> None:
@@ -108,18 +164,13 @@ def print_summary(summary: dict, as_json: bool) -> None:
         f"{'metric' if s['metric'] else 'NOT metric (no GCPs: up-aligned, scale assumed)'}, "
         f"{s['timings_s'].get('total', 0):.0f} s"
     )
+    nav = s.get("navigation") or {}
+    if nav.get("available") is False:
+        print(f"  no navigation: {nav.get('reason')} (routes answer 503 for this version)")
     for f in s["failures"]:
         print(f"  failed: {f['name']}: {f['reason']}")
     for w in s["warnings"]:
         print(f"  warning: {w}")
-
-
-def scratch_dir(prefix: str) -> Path:
-    from contracts.settings import get_settings
-
-    root = get_settings().scratch
-    root.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(dir=root, prefix=prefix))
 
 
 def checked_inputs(args) -> str:
@@ -140,30 +191,6 @@ def checked_inputs(args) -> str:
 
 
 def _build(args) -> int:
-    from contracts.settings import get_settings
-    from contracts.storage import open_store
-    from indoornav.cli import UserError
-    from pipeline import mapbundle
-    from pipeline.mapping import build_map
-    from pipeline.mapping.build import BuildError
-
     map_id = checked_inputs(args)
-    options = build_options(args)
-    work = scratch_dir(f"build-{map_id}-")
-    progress = StderrProgress()
-    try:
-        try:
-            summary = build_map(
-                args.photos_dir, work / "bundle", gcp=args.gcp, options=options, progress=progress
-            )
-        except (BuildError, ValueError) as exc:
-            raise UserError(str(exc)) from None
-        finally:
-            progress.close()
-        version = mapbundle.publish(open_store(get_settings()), map_id, summary.bundle_dir)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    out = {"map_id": map_id, "version": version, **summary.to_json()}
-    out.pop("bundle_dir", None)
-    print_summary(out, args.json)
+    print_summary(run_job("build", map_id, args), args.json)
     return 0

@@ -29,28 +29,30 @@ def register(sub) -> None:
 
 def resolve_bundle(map_id: str, version: str | None) -> tuple[Path, str]:
     """The local bundle directory of a map version, fetched from the store when needed."""
+    from contracts import mapstore
     from contracts.settings import get_settings
-    from contracts.storage import LocalStore, NotFound, open_store
+    from contracts.storage import NotFound, open_store
     from indoornav.cli import UserError
     from pipeline import mapbundle
 
     settings = get_settings()
     store = open_store(settings)
     try:
-        version = version or mapbundle.current(store, map_id)
+        version = version or mapstore.current(store, map_id)
     except ValueError as exc:
         raise UserError(str(exc)) from None
     if version is None:
         raise UserError(f"map {map_id!r} has no published version (build it first)")
-    if isinstance(store, LocalStore):
-        local = Path(settings.home) / "maps" / map_id / "versions" / version
-        if (local / mapbundle.MANIFEST).exists():
-            return local, version
-        raise UserError(f"map {map_id!r} has no complete version {version}")
+    try:
+        local = mapstore.local_bundle(store, map_id, version)
+    except NotFound as exc:
+        raise UserError(str(exc)) from None
+    if local is not None:
+        return local, version
     dest = settings.scratch / "bundles" / map_id / version
     if not (dest / mapbundle.MANIFEST).exists():
         try:
-            mapbundle.fetch(store, map_id, version, dest)
+            mapstore.fetch(store, map_id, version, dest)
         except NotFound as exc:
             raise UserError(str(exc)) from None
     return dest, version

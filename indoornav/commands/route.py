@@ -69,16 +69,14 @@ def _end(text: str, bundle: Path, version: str, what: str):
 
 
 def _operator_pois(map_id: str) -> list[dict]:
-    """The operator's POIs of the map (stored beside its versions, maps/{id}/pois.json)."""
+    """The operator's POIs of the map (stored beside its versions: contracts.mapstore)."""
+    from contracts import mapstore
     from contracts.settings import get_settings
-    from contracts.storage import NotFound, open_store
+    from contracts.storage import open_store
 
     try:
-        raw = open_store(get_settings()).get_bytes(f"maps/{map_id}/pois.json")
-    except NotFound:
-        return []
-    try:
-        return [p for p in json.loads(raw) if isinstance(p, dict) and "id" in p and "position" in p]
+        raw = mapstore.read_pois(open_store(get_settings()), map_id)
+        return [p for p in raw if isinstance(p, dict) and "id" in p and "position" in p]
     except ValueError:
         print(f"route: {map_id}: operator POIs are unreadable; ignored", file=sys.stderr)
         return []
@@ -89,6 +87,7 @@ def _photo_source(map_id: str, photos_dir: str | None):
 
     if photos_dir:
         return photos_from_dir(photos_dir)
+    from contracts import mapstore
     from contracts.settings import get_settings
     from contracts.storage import open_store
 
@@ -97,8 +96,7 @@ def _photo_source(map_id: str, photos_dir: str | None):
 
     def read(name: str) -> bytes:
         if not index:
-            for key in store.list(f"maps/{map_id}/photos/"):
-                index[key.rsplit("/", 1)[-1]] = key  # later photo sets win
+            index.update(mapstore.photo_index(store, map_id))
         if name not in index:
             raise KeyError(name)
         return store.get_bytes(index[name])

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import logging
 import math
-import time
 import unicodedata
 import uuid
 from typing import Annotated, Literal
@@ -20,9 +18,9 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, FastAPI, File, Form, HTTPException, UploadFile
 from fastapi.responses import FileResponse, JSONResponse
 
+from contracts import mapstore
 from contracts.queue import QueueUnavailable
 from contracts.schemas import (
-    BuildJobMessage,
     JobList,
     JobPublic,
     MapList,
@@ -35,7 +33,7 @@ from contracts.schemas import (
     PoiList,
     PoiPublic,
 )
-from contracts.storage import ObjectStore, StorageError
+from contracts.storage import StorageError
 from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services import maps as mapdata
 from services.common import (
@@ -125,15 +123,6 @@ def _check_gcp(data: bytes) -> None:
             ) from None
 
 
-def _forget(store: ObjectStore, keys: list[str]) -> None:
-    """Best effort: remove what a refused upload had stored (the store may be down)."""
-    for key in reversed(keys):
-        try:
-            store.delete(key)
-        except StorageError:
-            return
-
-
 @router.post(
     "/maps/{map_id}/photosets",
     status_code=202,
@@ -164,7 +153,7 @@ def upload_photoset(
     dupes = sorted({n for n in raw_names if n and raw_names.count(n) > 1})
     if dupes:
         raise HTTPException(status_code=400, detail=f"duplicate photo names: {dupes[:5]}")
-    if mode == "grow" and not store.exists(f"maps/{map_id}/CURRENT"):
+    if mode == "grow" and mapstore.current(store, map_id) is None:
         raise HTTPException(
             status_code=409,
             detail=f"map {map_id!r} has no published version to grow: upload with mode=build",
@@ -197,45 +186,28 @@ def upload_photoset(
             detail=f"no usable photo in the upload, nothing was stored: {shown}{more}",
         )
 
-    photoset_id = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:6]
-    job_id = uuid.uuid4().hex
-    keys: list[str] = []
-    stored: list[str] = []
+    def reader(up: UploadFile):
+        def read() -> bytes:
+            up.file.seek(0)
+            return up.file.read()
+
+        return read
+
     # Every photo is in the store before the 202: a worker that starts later, or again
     # after a crash, finds the whole set. If the store or the queue fails part-way, the
     # answer is a 503 and no job id: nothing is acknowledged that is not stored.
+    msg = None
     try:
-        for name, up in good:
-            key = f"maps/{map_id}/photos/{photoset_id}/{name}"
-            keys.append(key)
-            up.file.seek(0)
-            store.put_bytes(key, up.file.read())
-            stored.append(key)
-        gcp_key = None
-        if gcp_bytes is not None:
-            gcp_key = f"maps/{map_id}/photosets/{photoset_id}/gcp.csv"
-            store.put_bytes(gcp_key, gcp_bytes)
-            stored.append(gcp_key)
-        msg = BuildJobMessage(
-            job_id=job_id,
-            map_id=map_id,
-            mode=mode,
-            photoset_id=photoset_id,
-            photo_keys=keys,
-            gcp_key=gcp_key,
-            refused=[r.model_dump() for r in refused],
-        )
-        manifest = f"maps/{map_id}/photosets/{photoset_id}/manifest.json"
-        store.put_bytes(
-            manifest,
-            json.dumps({**msg.model_dump(mode="json"), "uploaded_at": time.time()}).encode(),
-        )
-        stored.append(manifest)
-        queue.submit(mode, map_id, msg, job_id=job_id)
+        msg = mapstore.accept_photoset(
+            store, map_id, mode, [mapstore.Photo(name, reader(up)) for name, up in good],
+            gcp=gcp_bytes, refused=[r.model_dump() for r in refused],
+        )  # fmt: skip
+        queue.submit(mode, map_id, msg, job_id=msg.job_id)
     except (StorageError, QueueUnavailable) as exc:
         what = "object store" if isinstance(exc, StorageError) else "job queue"
         log.warning("upload to map %s refused: %s unavailable: %s", map_id, what, exc)
-        _forget(store, stored)
+        if msg is not None:  # stored, but no job: take the set back
+            mapstore.forget_photoset(store, msg)
         raise HTTPException(
             status_code=503,
             detail=f"the {what} is unavailable, the photo set was not accepted "
@@ -243,12 +215,12 @@ def upload_photoset(
             headers={"Retry-After": "10"},
         ) from None
     body = PhotosetAccepted(
-        job_id=job_id,
+        job_id=msg.job_id,
         map_id=map_id,
-        photoset_id=photoset_id,
+        photoset_id=msg.photoset_id,
         mode=mode,
-        photos=len(keys),
-        job_url=f"/v1/jobs/{job_id}",
+        photos=len(msg.photo_keys),
+        job_url=f"/v1/jobs/{msg.job_id}",
         refused=refused,
         warnings=notes,
     )
@@ -263,7 +235,7 @@ def upload_photoset(
 )
 def rebuild_navigation(map_id: MapIdDep, store: StoreDep, queue: QueueDep) -> JSONResponse:
     """Rebuild the navigation artefacts of the current version as a new map version."""
-    if not store.exists(f"maps/{map_id}/CURRENT"):
+    if mapstore.current(store, map_id) is None:
         raise HTTPException(status_code=404, detail=f"map {map_id!r} has no published version")
     job_id = uuid.uuid4().hex
     msg = NavigationJobMessage(job_id=job_id, map_id=map_id)
@@ -330,7 +302,7 @@ def get_map(
         versions=out,
         stats=stats,
         photos_uploaded=len(photos),
-        photosets=sorted({k.split("/")[3] for k in photos}),
+        photosets=sorted({mapstore.photoset_of(k) for k in photos}),
         localization=loc.get(map_id),
     )
 
@@ -420,14 +392,9 @@ def delete_map(map_id: MapIdDep, store: StoreDep, records: RecordsDep) -> dict:
             detail=f"map {map_id!r} has {len(busy)} job(s) queued or running "
             f"({', '.join(busy[:3])}): cancel them first",
         )
-    prefix = f"maps/{map_id}/"
-    # CURRENT first: from then on no service serves the map, whatever else remains.
-    store.delete(prefix + "CURRENT")
-    keys = list(store.list(prefix))
-    for key in keys:
-        store.delete(key)
-    log.info("map %s deleted (%d objects)", map_id, len(keys) + 1)
-    return {"map_id": map_id, "deleted_objects": len(keys) + 1}
+    n = mapstore.delete_map(store, map_id)
+    log.info("map %s deleted (%d objects)", map_id, n)
+    return {"map_id": map_id, "deleted_objects": n}
 
 
 _EXPORTS = {
@@ -466,6 +433,9 @@ for _name, _media in _EXPORTS.items():
 def create_app() -> FastAPI:
     app = FastAPI(title="indoornav api", version="1", lifespan=checked_lifespan())
     app.include_router(router)
+    from services.health import add_healthz
+
+    add_healthz(app)  # 200 only when the store and Redis answer (compose healthchecks)
     return install(app)
 
 
