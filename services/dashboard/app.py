@@ -57,6 +57,9 @@ def create_app() -> FastAPI:
     app = FastAPI(title="indoornav dashboard", version="1", lifespan=checked_lifespan())
     app.include_router(router)
     app.include_router(api_router)
+    from services.health import add_healthz
+
+    add_healthz(app)  # 200 only when the store and Redis answer (compose healthchecks)
     return install(app)
 
 

@@ -199,6 +199,9 @@ def create_app() -> FastAPI:
         lifespan=checked_lifespan(on_shutdown=LOCALIZERS.close),  # stops the matchers
     )
     app.include_router(router)
+    from services.health import add_healthz
+
+    add_healthz(app)  # 200 only when the store and Redis answer (compose healthchecks)
     return install(app)
 
 

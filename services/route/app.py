@@ -164,6 +164,9 @@ def minimap(map_id: MapIdDep, minimap_id: str) -> Response:
 def create_app() -> FastAPI:
     app = FastAPI(title="indoornav route", version="1", lifespan=checked_lifespan())
     app.include_router(router)
+    from services.health import add_healthz
+
+    add_healthz(app)  # 200 only when the store and Redis answer (compose healthchecks)
     return install(app)
 
 
