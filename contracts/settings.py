@@ -149,6 +149,19 @@ def require_safe_settings(settings: Settings, *, role: str = "services") -> None
     if settings.env == "development":
         return
     problems = insecure_settings(settings, role=role)
+    # Redis holds the job queue and records: reachable beyond this host, it needs its
+    # password (requirepass) in the URL. A loopback or unix-socket Redis is exempt: the
+    # one `indoornav serve` launches for itself listens on 127.0.0.1 only.
+    if settings.redis_url:
+        from urllib.parse import parse_qs, urlsplit
+
+        url = urlsplit(settings.redis_url)
+        password = url.password or parse_qs(url.query).get("password", [""])[0]
+        local = url.scheme == "unix" or url.hostname in ("127.0.0.1", "localhost", "::1")
+        if not password and not local:
+            problems.append("INDOORNAV_REDIS_URL has no password (redis://:PASSWORD@host)")
+        elif password.lower().startswith(PLACEHOLDER_PREFIX):
+            problems.append("INDOORNAV_REDIS_URL's password is .env.example's placeholder")
     if problems:
         raise InsecureSettings(
             f"refusing to start with INDOORNAV_ENV={settings.env}: "
