@@ -8,7 +8,7 @@
 # Every setting comes from the environment (.env); the INDOORNAV_* names are the ones
 # contracts/settings.py reads, RAY_ADDRESS the one pipeline/parallel.py reads.
 # tests/test_deploy_compose.py checks this file against the code (no Docker engine needed).
-# Sizing: deploy/README.md.
+# Sizing, and why the object store is versitygw: deploy/README.md.
 
 name: indoornav
 
@@ -16,13 +16,14 @@ x-indoornav-env: &indoornav-env
   INDOORNAV_HOME: /data
   INDOORNAV_WORK_DIR: /scratch
   INDOORNAV_STORE: s3
-  INDOORNAV_S3_ENDPOINT: minio:9000
+  INDOORNAV_S3_ENDPOINT: s3:9000
   INDOORNAV_S3_ACCESS_KEY: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
   INDOORNAV_S3_SECRET_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
   INDOORNAV_S3_BUCKET: ${INDOORNAV_S3_BUCKET:-indoornav}
   INDOORNAV_S3_SECURE: "false"
   INDOORNAV_S3_REGION: ${INDOORNAV_S3_REGION:-us-east-1}
-  INDOORNAV_REDIS_URL: redis://redis:6379/0
+  # Redis's password (requirepass) in the URL: hex, so it needs no URL escaping.
+  INDOORNAV_REDIS_URL: redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD in .env}@redis:6379/0
   INDOORNAV_QUEUE_NAME: ${INDOORNAV_QUEUE_NAME:-indoornav}
   INDOORNAV_JOB_VISIBILITY_TIMEOUT_S: ${INDOORNAV_JOB_VISIBILITY_TIMEOUT_S:-14400}
   INDOORNAV_VERSION_POLL_S: ${INDOORNAV_VERSION_POLL_S:-1.0}
@@ -36,10 +37,11 @@ x-indoornav-env: &indoornav-env
   RAY_AUTH_MODE: disabled
   RAY_USAGE_STATS_ENABLED: "0"
 
-# The services wait for the store (bucket made) and the queue.
+# The services wait for the store and the queue. Each creates the bucket if it is not
+# there yet (contracts/storage.py, S3Store): no one-shot bucket container.
 x-needs-store-and-queue: &needs-store-and-queue
-  minio-init:
-    condition: service_completed_successfully
+  s3:
+    condition: service_healthy
   redis:
     condition: service_healthy
 
@@ -68,49 +70,50 @@ x-ray-node: &ray-node
     - worker-scratch:/scratch
 
 services:
-  minio:
-    image: minio/minio:${MINIO_TAG:-RELEASE.2025-04-22T22-12-26Z}
-    command: ["server", "/data", "--address", ":9000", "--console-address", ":9001"]
+  # The object store: versitygw (maintained, Apache-2.0) serving S3 from a directory
+  # of its volume (the posix backend: a bucket is a directory, an object a file).
+  # Global options come before the backend. The account is its root user's.
+  s3:
+    image: versity/versitygw:${VERSITYGW_TAG:-v1.7.0}
+    command: ["--port", ":9000", "--health", "/healthz", "posix", "/data"]
     environment:
-      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
-      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
-    ports:
-      - "${MINIO_CONSOLE_PORT:-9001}:9001"
+      ROOT_ACCESS_KEY: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
+      ROOT_SECRET_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
+      VGW_REGION: ${INDOORNAV_S3_REGION:-us-east-1}
     volumes:
-      - minio-data:/data
+      - s3-data:/data
     healthcheck:
-      test: ["CMD", "mc", "ready", "local"]
+      # The image is Alpine: busybox wget.
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9000/healthz"]
       interval: 5s
       timeout: 5s
       retries: 12
     restart: unless-stopped
 
-  # Creates the bucket once MinIO answers, then exits; everything else waits for it.
-  minio-init:
-    image: minio/mc:${MINIO_MC_TAG:-RELEASE.2025-04-16T18-13-26Z}
-    depends_on:
-      minio:
-        condition: service_healthy
-    environment:
-      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
-      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
-      INDOORNAV_S3_BUCKET: ${INDOORNAV_S3_BUCKET:-indoornav}
+  # Broker and job records. Append-only file plus snapshots: a restart loses no job.
+  # The password goes into a config file written at start (the image's entrypoint then
+  # drops to the redis user), so it is in no process's command line; redis-cli, the
+  # healthcheck, reads it from REDISCLI_AUTH. Without it a client gets NOAUTH (and
+  # redis-cli still exits 0: hence the grep for PONG).
+  redis:
+    image: redis:${REDIS_TAG:-7.4.6-alpine}
     entrypoint:
       - /bin/sh
       - -c
       - >-
-        mc alias set store http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" &&
-        mc mb --ignore-existing "store/$$INDOORNAV_S3_BUCKET"
-    restart: "no"
-
-  # Broker and job records. Append-only file plus snapshots: a restart loses no job.
-  redis:
-    image: redis:${REDIS_TAG:-7.4-alpine}
-    command: ["redis-server", "--port", "6379", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "300", "1"]
+        umask 077 &&
+        printf 'requirepass "%s"\n' "$$REDIS_PASSWORD" > /tmp/requirepass.conf &&
+        chown redis /tmp/requirepass.conf &&
+        exec docker-entrypoint.sh "$$@"
+      - sh
+    command: ["redis-server", "/tmp/requirepass.conf", "--port", "6379", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "300", "1"]
+    environment:
+      REDIS_PASSWORD: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env}
+      REDISCLI_AUTH: ${REDIS_PASSWORD:?set REDIS_PASSWORD in .env}
     volumes:
       - redis-data:/data
     healthcheck:
-      test: ["CMD", "redis-cli", "-p", "6379", "ping"]
+      test: ["CMD-SHELL", "redis-cli -p 6379 ping | grep -q PONG"]
       interval: 5s
       timeout: 3s
       retries: 12
@@ -194,14 +197,15 @@ services:
 
   # The services, each alone (scale localize for query load), and the gateway that serves
   # all of them behind one address (what `indoornav serve` runs; the phone page and the
-  # dashboard use it).
+  # dashboard use it). Each answers /healthz with 200 only when the store and Redis do
+  # (services/health.py; the gateway's own in services/gateway.py).
   api:
     <<: *service
     command: ["uvicorn", "services.api.app:app", "--host", "0.0.0.0", "--port", "8000"]
     ports:
       - "${API_PORT:-8001}:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
       interval: 10s
       timeout: 8s
       retries: 6
@@ -213,7 +217,7 @@ services:
     ports:
       - "${LOCALIZE_PORT:-8002}:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
       interval: 10s
       timeout: 8s
       retries: 6
@@ -225,7 +229,7 @@ services:
     ports:
       - "${ROUTE_PORT:-8003}:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/openapi.json', timeout=5)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
       interval: 10s
       timeout: 8s
       retries: 6
@@ -237,7 +241,7 @@ services:
     ports:
       - "${DASHBOARD_PORT:-8004}:8000"
     healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/dashboard/', timeout=5)"]
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
       interval: 10s
       timeout: 8s
       retries: 6
@@ -249,7 +253,6 @@ services:
     ports:
       - "${GATEWAY_PORT:-8000}:8000"
     healthcheck:
-      # /healthz answers only when the store and Redis do.
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=5)"]
       interval: 10s
       timeout: 8s
@@ -257,6 +260,6 @@ services:
       start_period: 20s
 
 volumes:
-  minio-data:
+  s3-data:
   redis-data:
   worker-scratch:

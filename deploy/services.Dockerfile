@@ -2,6 +2,19 @@
 # docker-compose.yml picks the app). The localiser calls pycolmap, so the pipeline's
 # dependencies are here too; Ray is installed (a dependency) but never started.
 # Built from the repository root: docker build -f deploy/services.Dockerfile .
+
+# The mobile client (web/): its pinned npm packages (web/package-lock.json), then its
+# build into web/dist, as scripts/setup.sh does. Only web/dist goes into the image.
+# Node 20: the version scripts/setup.sh asks for; nothing of Node is left in the image.
+FROM node:20.20.2-bookworm-slim AS web
+WORKDIR /web
+COPY web/package.json web/package-lock.json ./
+RUN npm ci --no-audit --no-fund --loglevel=error
+COPY web/tsconfig.json web/build.mjs ./
+COPY web/src/ src/
+COPY web/public/ public/
+RUN npm run build
+
 FROM python:3.11-slim-bookworm
 
 # open3d-cpu (the navigation artefacts the route service reads) links libusb and libgomp.
@@ -14,6 +27,7 @@ ENV PYTHONUNBUFFERED=1 \
     OMP_NUM_THREADS=1
 
 WORKDIR /app
+# Dependencies first (pinned in pyproject.toml): a code change does not reinstall them.
 COPY pyproject.toml README.md ./
 RUN python - <<'PY' > /tmp/requirements.txt
 import tomllib
@@ -25,8 +39,13 @@ COPY pipeline/ pipeline/
 COPY workers/ workers/
 COPY services/ services/
 COPY indoornav/ indoornav/
-# Imported from /app (not pip-installed): the dashboard's static pages are plain files
-# beside the code, and Ray's worker processes inherit PYTHONPATH from their node.
+# The package itself, editable as scripts/setup.sh installs it: the `indoornav` command
+# and the distribution's metadata, with the code staying in /app (the dashboard's static
+# pages are plain files beside it). Its dependencies are the pinned ones above: pip
+# check fails the build if they do not fit together.
+RUN pip install --no-deps -e . && pip check
+# services/gateway.py serves /app/ from web/dist beside the services package.
+COPY --from=web /web/dist/ web/dist/
 ENV PYTHONPATH=/app
 
 RUN useradd --create-home --uid 1000 indoornav \

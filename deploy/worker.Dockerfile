@@ -30,8 +30,11 @@ COPY pipeline/ pipeline/
 COPY workers/ workers/
 COPY services/ services/
 COPY indoornav/ indoornav/
-# Imported from /app (not pip-installed): the dashboard's static pages are plain files
-# beside the code, and Ray's worker processes inherit PYTHONPATH from their node.
+# The package itself, editable as scripts/setup.sh installs it: the `indoornav` command
+# and the distribution's metadata, with the code staying in /app. Its dependencies are
+# the pinned ones above: pip check fails the build if they do not fit together.
+RUN pip install --no-deps -e . && pip check
+# Ray's worker processes inherit PYTHONPATH from their node: /app whatever their cwd.
 ENV PYTHONPATH=/app
 
 RUN useradd --create-home --uid 1000 indoornav \
