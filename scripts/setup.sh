@@ -33,4 +33,34 @@ if ! command -v npm >/dev/null; then
   exit 1
 fi
 (cd web && npm ci --no-audit --no-fund --loglevel=error && npm run --silent build)
+
+# Real S3 servers for the storage tests (tests/conftest.py, real_s3_server): MinIO, and
+# versitygw, the one docker-compose.yml deploys; each built from its Go module, pinned,
+# into a cache outside the work tree, so a fresh clone on this machine (CI) reuses it.
+# Skipped when built (a `module` file beside the binary names what it was built from).
+# First build on this 2-core machine, shared with other work (load 5-20): 10.5 min for
+# MinIO (470 CPU-s), 6.5 for versitygw (150 CPU-s). Without Go, or if a build fails,
+# those tests are skipped (they say why) and the rest run on moto.
+S3_SERVERS_CACHE="${INDOORNAV_CACHE:-$HOME/.cache/indoornav}/s3-servers"
+for server in "minio github.com/minio/minio@v0.0.0-20260212201848-7aac2a2c5b7c" \
+              "versitygw github.com/versity/versitygw/cmd/versitygw@v1.7.0"; do
+  read -r name module <<<"$server"
+  dir="$S3_SERVERS_CACHE/$name"
+  if [ -x "$dir/$name" ] && [ "$(cat "$dir/module" 2>/dev/null)" = "$module" ]; then
+    continue
+  fi
+  if ! command -v go >/dev/null; then
+    echo "setup: go not found: the storage tests skip $name (install Go to build it)" >&2
+    continue
+  fi
+  echo "setup: building $name for the storage tests ($module; minutes, once)" >&2
+  start=$SECONDS
+  if mkdir -p "$dir" && rm -f "$dir/module" "$dir/$name" \
+     && GOBIN="$dir" CGO_ENABLED=0 nice -n 10 go install "$module"; then
+    echo "$module" >"$dir/module"
+    echo "setup: built $dir/$name in $((SECONDS - start)) s" >&2
+  else
+    echo "setup: building $name failed: the storage tests skip it" >&2
+  fi
+done
 echo "setup: ok ($(.venv/bin/python -c 'import pycolmap, open3d; print("pycolmap", pycolmap.__version__, "open3d", open3d.__version__)'))" >&2

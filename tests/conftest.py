@@ -86,6 +86,68 @@ def s3_endpoint(tmp_path_factory) -> Iterator[str]:
         stop_proc(proc)
 
 
+# Real S3 servers, built from their Go modules by scripts/setup.sh into a cache outside the
+# work tree (a fresh clone, as CI makes, reuses it): MinIO, and versitygw, the server
+# docker-compose.yml deploys. INDOORNAV_CACHE moves the cache.
+S3_SERVERS_CACHE = (
+    Path(os.environ.get("INDOORNAV_CACHE") or Path.home() / ".cache" / "indoornav") / "s3-servers"
+)
+
+
+@pytest.fixture(scope="session")
+def real_s3_server(tmp_path_factory) -> Iterator:
+    """`real_s3_server("minio" | "versitygw")`: that server on a free loopback port,
+    started once a session, as (endpoint "host:port", access key, secret key); the test
+    is skipped when scripts/setup.sh has not built it ({S3_SERVERS_CACHE}/NAME/NAME)."""
+    import urllib.request
+
+    started: dict[str, tuple[str, str, str]] = {}
+    procs: list[subprocess.Popen] = []
+    access, secret = "indoornav-test", "indoornav-test-secret"
+
+    def start(name: str) -> tuple[str, str, str]:
+        if name in started:
+            return started[name]
+        exe = S3_SERVERS_CACHE / name / name
+        if not exe.exists():
+            pytest.skip(f"{exe} is not built (scripts/setup.sh builds it with go)")
+        port, d = free_port(), tmp_path_factory.mktemp(name)
+        if name == "minio":
+            argv = [str(exe), "server", str(d / "data"), "--quiet", "--address",
+                    f"127.0.0.1:{port}", "--console-address", f"127.0.0.1:{free_port()}"]  # fmt: skip
+            env = {"MINIO_ROOT_USER": access, "MINIO_ROOT_PASSWORD": secret,
+                   "MINIO_BROWSER": "off", "MINIO_UPDATE": "off"}  # fmt: skip
+            health = "/minio/health/ready"
+        else:  # as docker-compose.yml runs it
+            (d / "data").mkdir()
+            argv = [str(exe), "--port", f"127.0.0.1:{port}", "--health", "/healthz", "--quiet",
+                    "posix", str(d / "data")]  # fmt: skip
+            env = {"ROOT_ACCESS_KEY": access, "ROOT_SECRET_KEY": secret}
+            health = "/healthz"
+        log = open(d / "server.log", "wb")  # noqa: SIM115 (lives as long as the server)
+        proc = subprocess.Popen(argv, cwd=d, env={**os.environ, **env}, stdout=log,
+                                stderr=subprocess.STDOUT)  # fmt: skip
+        procs.append(proc)
+        wait_port(port, proc, name, timeout=60)
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}{health}", timeout=2):
+                    break
+            except OSError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError(f"{name} is not ready: see {d / 'server.log'}") from None
+                time.sleep(0.2)
+        started[name] = (f"127.0.0.1:{port}", access, secret)
+        return started[name]
+
+    try:
+        yield start
+    finally:
+        for p in procs:
+            stop_proc(p)
+
+
 SCENES = ROOT / "data" / "scenes"
 
 

@@ -1,4 +1,6 @@
-"""Both object-store backends behave the same: local directory and S3 (moto's server)."""
+"""Both object-store backends behave the same: local directory and S3, on moto's server
+and on real ones (MinIO, and versitygw, the server docker-compose.yml deploys) where
+scripts/setup.sh has built them (tests/conftest.py, real_s3_server)."""
 
 from __future__ import annotations
 
@@ -9,14 +11,23 @@ import pytest
 from contracts.settings import Settings
 from contracts.storage import LocalStore, NotFound, ObjectStore, S3Store, open_store
 
+S3_SERVERS = ["moto", "minio", "versitygw"]
 
-@pytest.fixture(params=["local", "s3"])
+
+def _s3_server(request, name: str) -> tuple[str, str, str]:
+    """(endpoint, access key, secret key) of that S3 server."""
+    if name == "moto":
+        return request.getfixturevalue("s3_endpoint"), "test", "test"
+    return request.getfixturevalue("real_s3_server")(name)
+
+
+@pytest.fixture(params=["local", *(f"s3-{n}" for n in S3_SERVERS)])
 def store(request, tmp_path) -> ObjectStore:
     if request.param == "local":
         return LocalStore(tmp_path / "store")
-    endpoint = request.getfixturevalue("s3_endpoint")
+    endpoint, access, secret = _s3_server(request, request.param.removeprefix("s3-"))
     # A fresh bucket per test keeps the tests independent on one server.
-    return S3Store(endpoint, "test", "test", f"t-{uuid.uuid4().hex[:12]}")
+    return S3Store(endpoint, access, secret, f"t-{uuid.uuid4().hex[:12]}")
 
 
 def test_put_get_exists_delete(store: ObjectStore):
@@ -63,12 +74,14 @@ def test_bad_keys_are_refused(store: ObjectStore, key: str):
         store.put_bytes(key, b"x")
 
 
-def test_open_store_follows_settings(tmp_path, s3_endpoint):
+@pytest.mark.parametrize("server", S3_SERVERS)
+def test_open_store_follows_settings(request, tmp_path, server):
+    s3_endpoint, access, secret = _s3_server(request, server)
     local = open_store(Settings(home=tmp_path))
     assert isinstance(local, LocalStore) and local.root == tmp_path
     s3 = open_store(
-        Settings(store="s3", s3_endpoint=s3_endpoint, s3_access_key="test",
-                 s3_secret_key="test", s3_bucket="from-settings")
+        Settings(store="s3", s3_endpoint=s3_endpoint, s3_access_key=access,
+                 s3_secret_key=secret, s3_bucket="from-settings")
     )  # fmt: skip
     s3.put_bytes("k", b"v")
     assert isinstance(s3, S3Store) and s3.get_bytes("k") == b"v"
