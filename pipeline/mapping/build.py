@@ -9,37 +9,39 @@ temporary name and renamed when complete, so a failed build leaves nothing half-
 
 from __future__ import annotations
 
-import datetime as _dt
-import json
 import os
 import shutil
 import tempfile
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from pipeline import mapbundle, parallel
+from pipeline import parallel
 from pipeline.mapping import database as dbm
+from pipeline.mapping.assemble import (
+    BuildSummary,
+    BundleContents,
+    ProgressFn,
+    Timer,
+    Workspace,
+    write_bundle,
+    write_model,
+)
 from pipeline.mapping.features import (
     FeatureOptions,
     ImageFeatures,
-    PhotoFailure,
     extract_features,
     list_photos,
 )
-from pipeline.mapping.georef import GCP, GeorefOptions, GeorefResult, georeference, read_gcp_csv
+from pipeline.mapping.georef import GCP, GeorefOptions, georeference, read_gcp_csv
 from pipeline.mapping.mapper import MapperOptions, registered_names, run_mapper
 from pipeline.mapping.matching import MatchOptions, PairResult, match_pairs, write_to_database
 from pipeline.mapping.merge import MergeReport, boundary_pairs
 from pipeline.mapping.pairs import PairOptions, select_pairs
 from pipeline.mapping.retrieval import RetrievalIndex
-
-# progress(stage, done, total): `total` 0 means "no count, just started"
-ProgressFn = Callable[[str, int, int], None]
 
 STAGES = ("features", "retrieval", "matching", "mapping", "merging", "georeferencing", "bundle")
 
@@ -61,77 +63,44 @@ class BuildOptions:
 
 
 @dataclass
-class BuildSummary:
-    bundle_dir: str
-    photos_given: int
-    photos_registered: int
-    points: int
-    fragments: int
-    mean_reprojection_error_px: float
-    metric: bool
-    failures: list[dict]
-    timings_s: dict[str, float]
-    pairs_matched: int
-    pairs_verified: int
-    warnings: list[str] = field(default_factory=list)
-    cpu_s: dict[str, float] = field(default_factory=dict)  # CPU seconds per stage
-    registered_new: int | None = None  # grow only: photos of the new set registered
+class RayReport:
+    """Where a build ran (report.json `ray`)."""
 
-    @property
-    def registered_ratio(self) -> float:
-        return self.photos_registered / self.photos_given if self.photos_given else 0.0
+    address: str
+    cpus: int
+    # tasks per function and node: shows the work spread over a cluster (fills as they run)
+    tasks_by_node: dict[str, dict[str, int]]
+    nodes: dict[str, str]  # node id -> name
 
     def to_json(self) -> dict:
-        d = asdict(self)
-        d["registered_ratio"] = round(self.registered_ratio, 4)
-        return d
+        return {
+            "address": self.address,
+            "cpus": self.cpus,
+            "tasks_by_node": self.tasks_by_node,
+            "nodes": self.nodes,
+        }
 
 
-def _jsonable(o):
-    if is_dataclass(o):
-        return {k: _jsonable(v) for k, v in asdict(o).items()}
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.generic):
-        return o.item()
-    return o
+@dataclass
+class BuildReport:
+    """What a build adds to report.json (assemble.write_bundle adds the rest)."""
 
+    ray: RayReport
+    photos_given: int
+    features_per_photo_median: int
+    fragments_first_pass: int
+    merge: MergeReport | None
+    other_fragments: list[tuple[int, int]]  # (photos, points) of each model but the map's
 
-class Timer:
-    """Wall time per stage, and CPU time (the driver's, all threads, plus its Ray tasks'):
-    wall time depends on what else the machine runs, CPU time much less."""
-
-    def __init__(self, progress: ProgressFn | None):
-        self.timings: dict[str, float] = {}
-        self.cpu: dict[str, float] = {}
-        self.progress = progress
-
-    @contextmanager
-    def stage(self, name: str):
-        if self.progress:
-            self.progress(name, 0, 0)
-        t0 = time.perf_counter()
-        c0 = time.process_time() + parallel.task_cpu_seconds()
-        try:
-            yield
-        finally:
-            self.timings[name] = round(self.timings.get(name, 0.0) + time.perf_counter() - t0, 3)
-            c = time.process_time() + parallel.task_cpu_seconds() - c0
-            self.cpu[name] = round(self.cpu.get(name, 0.0) + c, 3)
-
-    def counter(self, name: str, total: int) -> Callable[[int], None]:
-        done = [0]
-        if self.progress:
-            self.progress(name, 0, total)
-
-        def step(n: int) -> None:
-            done[0] += n
-            if self.progress:
-                self.progress(name, done[0], total)
-
-        return step
+    def to_json(self) -> dict:
+        return {
+            "ray": self.ray.to_json(),
+            "photos_given": self.photos_given,
+            "features_per_photo_median": self.features_per_photo_median,
+            "fragments_first_pass": self.fragments_first_pass,
+            "merge": self.merge.to_json() if self.merge else None,
+            "other_fragments": [{"photos": n, "points": p} for n, p in self.other_fragments],
+        }
 
 
 def resolve_photos(
@@ -192,169 +161,6 @@ def match_and_store(
     return results, write_to_database(db, image_ids, results, options, capture_gap)
 
 
-def write_model(rec, model_dir: Path) -> None:
-    model_dir.mkdir(parents=True, exist_ok=True)
-    rec.write_binary(os.fspath(model_dir))
-
-
-def model_stats(rec) -> dict:
-    return {
-        "photos_registered": int(rec.num_reg_images()),
-        "points": int(rec.num_points3D()),
-        "mean_reprojection_error_px": round(float(rec.compute_mean_reprojection_error()), 4),
-        "mean_track_length": round(float(rec.compute_mean_track_length()), 3),
-        "mean_observations_per_photo": round(
-            float(rec.compute_mean_observations_per_reg_image()), 2
-        ),
-    }
-
-
-def cameras_json(db, groups: dict[tuple, int]) -> list[dict]:
-    by_id = {c.camera_id: c for c in db.read_all_cameras()}
-    out = []
-    for key, cid in groups.items():
-        c = by_id[cid]
-        out.append(
-            {
-                "camera_id": cid,
-                "model": c.model.name,
-                "width": c.width,
-                "height": c.height,
-                "params": [float(x) for x in c.params],
-                "group": {
-                    "width": key[0],
-                    "height": key[1],
-                    "make": key[2],
-                    "model": key[3],
-                    "focal_length_35mm": key[4],
-                },
-            }
-        )
-    return out
-
-
-def refine_cameras_json(cams: list[dict], rec) -> list[dict]:
-    """Intrinsics as refined by bundle adjustment (what localisation must use)."""
-    for c in cams:
-        if rec.exists_camera(c["camera_id"]):
-            c["params"] = [float(x) for x in rec.camera(c["camera_id"]).params]
-    return cams
-
-
-def add_localization_index(bundle_dir: Path, warnings: list[str]) -> None:
-    """Build the localisation helper's retrieval index into the bundle, if that module
-    exists in this checkout; the bundle is complete without it (localisation builds it
-    itself), so its absence is only noted."""
-    try:
-        from pipeline.localization import index as loc_index  # type: ignore[import-not-found]
-    except ImportError:
-        warnings.append("pipeline.localization.index not available: no localisation index")
-        return
-    loc_index.build_index(bundle_dir)
-
-
-def finish_bundle(
-    tmp_dir: Path,
-    out_dir: Path,
-    *,
-    rec,
-    georef: GeorefResult,
-    db,
-    groups: dict[tuple, int],
-    photos: list[dict],
-    failures: list[PhotoFailure],
-    retrieval: RetrievalIndex,
-    fragments: int,
-    photos_given: int,
-    timer: Timer,
-    report: dict,
-    gcp_path: str | os.PathLike | None,
-    options: BuildOptions,
-    pairs_matched: int,
-    pairs_verified: int,
-    warnings: list[str],
-    kind: str,
-) -> BuildSummary:
-    """Write every bundle file into tmp_dir, then rename it to out_dir."""
-    with timer.stage("bundle"):
-        write_model(rec, tmp_dir / mapbundle.MODEL_DIR)
-        reg = registered_names(rec)
-        keep = [k for k, n in enumerate(retrieval.names) if n in reg]
-        RetrievalIndex(
-            retrieval.words, [retrieval.names[k] for k in keep], retrieval.vectors[keep]
-        ).save(tmp_dir / mapbundle.RETRIEVAL)
-        cams = refine_cameras_json(cameras_json(db, groups), rec)
-        db.close()  # before the localisation index opens it, and before the rename
-        (tmp_dir / mapbundle.CAMERAS).write_text(json.dumps(cams, indent=2))
-        for p in photos:
-            if p["state"] == "extracted":
-                p["state"] = "registered" if p["name"] in reg else "unregistered"
-        unregistered = [
-            PhotoFailure(p["name"], "unregistered: no model could place it")
-            for p in photos
-            if p["state"] == "unregistered"
-        ]
-        all_failures = [f.to_json() for f in failures + unregistered]
-        (tmp_dir / mapbundle.PHOTOS).write_text(json.dumps(photos, indent=2))
-        (tmp_dir / mapbundle.FAILURES).write_text(json.dumps(all_failures, indent=2))
-        if gcp_path:
-            shutil.copyfile(gcp_path, tmp_dir / mapbundle.GCP)
-        ms = model_stats(rec)
-        stats = {
-            "photos_given": photos_given,
-            **ms,
-            "registered_ratio": round(ms["photos_registered"] / max(1, photos_given), 4),
-            "fragments": fragments,
-            "metric": georef.metric,
-            "failed": len(all_failures),
-        }
-        (tmp_dir / mapbundle.STATS).write_text(json.dumps(stats, indent=2))
-    if options.localization_index:
-        with timer.stage("localization_index"):
-            add_localization_index(tmp_dir, warnings)
-    timer.timings["total"] = round(sum(v for k, v in timer.timings.items() if k != "total"), 3)
-    timer.cpu["total"] = round(sum(v for k, v in timer.cpu.items() if k != "total"), 3)
-    report.update(
-        {
-            "kind": kind,
-            "timings_s": timer.timings,
-            "cpu_s": timer.cpu,
-            "georeferencing": georef.to_json(),
-            "pairs_matched": pairs_matched,
-            "pairs_verified": pairs_verified,
-            "options": _jsonable(options),
-            "warnings": warnings,
-        }
-    )
-    (tmp_dir / mapbundle.REPORT).write_text(json.dumps(_jsonable(report), indent=2))
-    files = sorted(p.relative_to(tmp_dir).as_posix() for p in tmp_dir.rglob("*") if p.is_file())
-    manifest = {
-        "schema": mapbundle.SCHEMA,
-        "created_utc": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "kind": kind,
-        "files": files,
-    }
-    (tmp_dir / mapbundle.MANIFEST).write_text(json.dumps(manifest, indent=2))
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    os.replace(tmp_dir, out_dir)
-    return BuildSummary(
-        bundle_dir=os.fspath(out_dir),
-        photos_given=photos_given,
-        photos_registered=stats["photos_registered"],
-        points=stats["points"],
-        fragments=fragments,
-        mean_reprojection_error_px=stats["mean_reprojection_error_px"],
-        metric=georef.metric,
-        failures=all_failures,
-        timings_s=dict(timer.timings),
-        cpu_s=dict(timer.cpu),
-        pairs_matched=pairs_matched,
-        pairs_verified=pairs_verified,
-        warnings=warnings,
-    )
-
-
 def prepare_out_dir(out_dir: str | os.PathLike) -> tuple[Path, Path]:
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
@@ -362,6 +168,21 @@ def prepare_out_dir(out_dir: str | os.PathLike) -> tuple[Path, Path]:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.building."))
     return out, tmp
+
+
+@contextmanager
+def workspace(out_dir: str | os.PathLike, prefix: str) -> Iterator[Workspace]:
+    """`out_dir` must not exist or be empty. On leaving, the database is closed, the
+    scratch directory removed, and so is the bundle if write_bundle did not complete it."""
+    out, tmp = prepare_out_dir(out_dir)
+    ws = Workspace(out, tmp, Path(tempfile.mkdtemp(prefix=prefix)))
+    try:
+        yield ws
+    finally:
+        ws.close_database()
+        shutil.rmtree(ws.work, ignore_errors=True)
+        if ws.tmp.exists():
+            shutil.rmtree(ws.tmp, ignore_errors=True)
 
 
 def merge_fragments(
@@ -463,12 +284,10 @@ def build_map(
     options = options or BuildOptions()
     items = resolve_photos(photos)
     gcps: list[GCP] | None = read_gcp_csv(gcp) if gcp else None  # bad CSV fails early
-    out, tmp = prepare_out_dir(out_dir)
-    work = Path(tempfile.mkdtemp(prefix="indoornav-build-"))
     timer = Timer(progress)
     warnings: list[str] = []
-    db = None
-    try:
+    with workspace(out_dir, "indoornav-build-") as ws:
+        work = ws.work
         with parallel.session() as ray_info, parallel.track_nodes() as tasks_by_node:
             with timer.stage("features"):
                 ext = extract_features(
@@ -481,10 +300,10 @@ def build_map(
                     + "; ".join(f"{f.name}: {f.reason}" for f in ext.failures[:5])
                 )
             names = [f.name for f in features]
-            image_dir = work / "images"
+            image_dir = ws.image_dir
             stage_images(features, image_dir)
-            db_path = tmp / mapbundle.DATABASE
-            db = dbm.open_database(db_path)
+            db_path = ws.db_path
+            db = ws.open_database()
             image_ids, groups = dbm.add_images(db, features, options.camera)
             cameras = dbm.cameras_by_image(db, image_ids)
 
@@ -534,59 +353,39 @@ def build_map(
                     timer=timer,
                 )
                 verified += merge_report.verified_added
-            rec = models[0]
-            fragments = len(models)
 
             with timer.stage("georeferencing"):
-                geo = georeference(rec, gcps, options.georef)
+                geo = georeference(models[0], gcps, options.georef)
             warnings += geo.warnings
 
-            failed = {f.name: f for f in ext.failures}
-            photos_json = [
-                {"name": n, "state": "failed" if n in failed else "extracted"} for n, _ in items
-            ]
-            report = {
-                "ray": {
-                    "address": ray_info.address or "local",
-                    "cpus": ray_info.num_cpus,
-                    # tasks per function and node: shows the work spread over a cluster
-                    "tasks_by_node": tasks_by_node,
-                    "nodes": parallel.node_names(),
-                },
-                "photos_given": len(items),
-                "features_per_photo_median": int(np.median([len(f.keypoints) for f in features])),
-                "fragments_first_pass": fragments_first,
-                "merge": merge_report.to_json() if merge_report else None,
-                "other_fragments": [
-                    {"photos": m.num_reg_images(), "points": m.num_points3D()} for m in models[1:]
-                ],
-            }
-            summary = finish_bundle(
-                tmp,
-                out,
-                rec=rec,
+            report = BuildReport(
+                ray=RayReport(
+                    address=ray_info.address or "local",
+                    cpus=ray_info.num_cpus,
+                    tasks_by_node=tasks_by_node,
+                    nodes=parallel.node_names(),
+                ),
+                photos_given=len(items),
+                features_per_photo_median=int(np.median([len(f.keypoints) for f in features])),
+                fragments_first_pass=fragments_first,
+                merge=merge_report,
+                other_fragments=[(m.num_reg_images(), m.num_points3D()) for m in models[1:]],
+            )
+            contents = BundleContents(
+                kind="build",
+                models=models,
                 georef=geo,
-                db=db,
-                groups=groups,
-                photos=photos_json,
+                camera_groups=groups,
+                photos=[n for n, _ in items],
+                failed={f.name for f in ext.failures},
                 failures=ext.failures,
                 retrieval=retrieval,
-                fragments=fragments,
-                photos_given=len(items),
-                timer=timer,
-                report=report,
-                gcp_path=gcp,
-                options=options,
                 pairs_matched=len(matched),
                 pairs_verified=verified,
+                report=report,
+                gcp=gcp,
+                options=options,
                 warnings=warnings,
-                kind="build",
+                timer=timer,
             )
-            db = None
-            return summary
-    finally:
-        if db is not None:
-            db.close()
-        shutil.rmtree(work, ignore_errors=True)
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+            return write_bundle(contents, ws)

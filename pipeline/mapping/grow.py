@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,20 +29,23 @@ import numpy as np
 
 from pipeline import mapbundle, parallel
 from pipeline.mapping import database as dbm
+from pipeline.mapping.assemble import (
+    BuildSummary,
+    BundleContents,
+    ProgressFn,
+    Timer,
+    write_bundle,
+    write_model,
+)
 from pipeline.mapping.build import (
     BuildError,
     BuildOptions,
-    BuildSummary,
-    ProgressFn,
-    Timer,
-    finish_bundle,
     match_and_store,
     merge_fragments,
-    prepare_out_dir,
     resolve_photos,
     run_mapper,
     stage_images,
-    write_model,
+    workspace,
 )
 from pipeline.mapping.features import ExifCamera, ImageFeatures, PhotoFailure, extract_features
 from pipeline.mapping.georef import (
@@ -56,6 +58,7 @@ from pipeline.mapping.georef import (
     umeyama,
 )
 from pipeline.mapping.mapper import registered_names
+from pipeline.mapping.merge import MergeReport
 from pipeline.mapping.pairs import retrieval_pairs, windowed_pairs
 from pipeline.mapping.retrieval import RetrievalIndex
 
@@ -71,6 +74,28 @@ class GrowOptions:
     rep_every: int = 10  # every n-th new photo is a representative
     spread: int = 12  # map photos spread over the map, matched with each representative
     min_connect_inliers: int = 50  # a verified pair this strong links the set to the map
+
+
+@dataclass
+class GrowReport:
+    """What a grow adds to report.json (assemble.write_bundle adds the rest)."""
+
+    grown_from: str  # the map's version, or its directory when it has none
+    photos_new: int
+    pairs_new_map: int
+    pairs_new_new: int
+    new_photos_linked: int  # new photos with a strong verified pair to a map photo
+    merge: MergeReport | None
+
+    def to_json(self) -> dict:
+        return {
+            "grown_from": self.grown_from,
+            "photos_new": self.photos_new,
+            "pairs_new_map": self.pairs_new_map,
+            "pairs_new_new": self.pairs_new_new,
+            "new_photos_linked": self.new_photos_linked,
+            "merge": self.merge.to_json() if self.merge else None,
+        }
 
 
 def _old_features(db, names_ids: list[tuple[str, int]]) -> list[ImageFeatures]:
@@ -113,15 +138,12 @@ def grow_map(
             "rename the new photos"
         )
     new_gcps: list[GCP] = read_gcp_csv(gcp) if gcp else []
-    out, tmp = prepare_out_dir(out_dir)
-    work = Path(tempfile.mkdtemp(prefix="indoornav-grow-"))
     timer = Timer(progress)
     warnings: list[str] = []
-    db = None
-    try:
-        shutil.copyfile(bundle.database_path, tmp / mapbundle.DATABASE)
-        db_path = tmp / mapbundle.DATABASE
-        db = dbm.open_database(db_path)
+    with workspace(out_dir, "indoornav-grow-") as ws:
+        work, db_path = ws.work, ws.db_path
+        shutil.copyfile(bundle.database_path, db_path)
+        db = ws.open_database()
         old_rec = bundle.reconstruction()
         old_centres = camera_centres(old_rec)
         with parallel.session():
@@ -205,7 +227,7 @@ def grow_map(
                 )
 
             with timer.stage("mapping"):
-                image_dir = work / "images"
+                image_dir = ws.image_dir
                 stage_images(new, image_dir)
                 seed_dir = work / "input"
                 write_model(old_rec, seed_dir)
@@ -253,56 +275,40 @@ def grow_map(
             # retrieval index of the grown map: old vectors kept, new ones added
             full = RetrievalIndex(ridx.words, list(ridx.names), ridx.vectors)
             full.add([f.name for f in new], [f.descriptors for f in new])
-            failed = {f.name for f in ext.failures}
-            photos_json = [
-                {"name": p["name"], "state": "extracted" if p["state"] != "failed" else "failed"}
-                for p in bundle.photos
-            ] + [{"name": n, "state": "failed" if n in failed else "extracted"} for n, _ in items]
+            old_failed = {p["name"] for p in bundle.photos if p["state"] == "failed"}
             old_failures = [
                 PhotoFailure(f["name"], f["reason"])
                 for f in bundle.failures
                 if not f["reason"].startswith("unregistered")
             ]
-            gcp_out = _combined_gcp_csv(bundle, new_gcps, work)
-            report = {
-                "grown_from": bundle.manifest.get("version") or os.fspath(bundle.root),
-                "photos_new": len(items),
-                "pairs_new_map": sum(1 for i, j in pairs if i < M <= j),
-                "pairs_new_new": sum(1 for i, j in pairs if i >= M),
-                "new_photos_linked": len(linked),
-                "merge": merge_report.to_json() if merge_report else None,
-            }
-            reg_before_new = len(registered_names(rec) & new_names)
-            summary = finish_bundle(
-                tmp,
-                out,
-                rec=rec,
+            report = GrowReport(
+                grown_from=bundle.manifest.get("version") or os.fspath(bundle.root),
+                photos_new=len(items),
+                pairs_new_map=sum(1 for i, j in pairs if i < M <= j),
+                pairs_new_new=sum(1 for i, j in pairs if i >= M),
+                new_photos_linked=len(linked),
+                merge=merge_report,
+            )
+            contents = BundleContents(
+                kind="grow",
+                models=models,
                 georef=geo,
-                db=db,
-                groups=groups,
-                photos=photos_json,
+                camera_groups=groups,
+                photos=[p["name"] for p in bundle.photos] + [n for n, _ in items],
+                failed=old_failed | {f.name for f in ext.failures},
                 failures=old_failures + ext.failures,
                 retrieval=full,
-                fragments=len(models),
-                photos_given=len(photos_json),
-                timer=timer,
-                report=report,
-                gcp_path=gcp_out,
-                options=bo,
                 pairs_matched=len(pairs),
                 pairs_verified=verified,
+                report=report,
+                gcp=_combined_gcp_csv(bundle, new_gcps, work),
+                options=bo,
                 warnings=warnings,
-                kind="grow",
+                timer=timer,
             )
-            db = None
-            summary.registered_new = reg_before_new
+            summary = write_bundle(contents, ws)
+            summary.registered_new = len(registered_names(rec) & new_names)
             return summary
-    finally:
-        if db is not None:
-            db.close()
-        shutil.rmtree(work, ignore_errors=True)
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _back_to_map_frame(
