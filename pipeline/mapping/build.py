@@ -136,29 +136,38 @@ def stage_images(features: Sequence[ImageFeatures], image_dir: Path) -> None:
                 shutil.copyfile(f.path, link)
 
 
+@dataclass
+class ImageSet:
+    """Photos to match, in one index space: a pair (i, j) indexes these lists."""
+
+    names: list[str]
+    features: list[ImageFeatures]
+    image_ids: list[int]  # in the database
+    cameras: list  # pycolmap cameras, one per photo
+    similarity: np.ndarray | None = None  # retrieval scores between the photos
+    # how far apart photos i and j were taken in the walk (None: unknown); default |i - j|
+    capture_gap: Callable[[int, int], int | None] | None = None
+
+
 def match_and_store(
     db,
     pairs: Sequence[tuple[int, int]],
-    features: Sequence[ImageFeatures],
-    image_ids: Sequence[int],
-    cameras: Sequence[object],
+    images: ImageSet,
     options: MatchOptions,
     step: Callable[[int], None] | None,
-    capture_gap: Callable[[int, int], int | None] | None = None,
 ) -> tuple[list[PairResult], int]:
-    """Match and verify (Ray), then write (driver). `capture_gap(i, j)`: how far apart the
-    two photos were taken in the walk (None: unknown); default |i - j|."""
+    """Match and verify (Ray), then write (driver)."""
     if not pairs:
         return [], 0
     results = match_pairs(
         pairs,
-        [f.keypoints for f in features],
-        [f.descriptors for f in features],
-        cameras,
+        [f.keypoints for f in images.features],
+        [f.descriptors for f in images.features],
+        images.cameras,
         options,
         progress=step,
     )
-    return results, write_to_database(db, image_ids, results, options, capture_gap)
+    return results, write_to_database(db, images.image_ids, results, options, images.capture_gap)
 
 
 def prepare_out_dir(out_dir: str | os.PathLike) -> tuple[Path, Path]:
@@ -186,70 +195,42 @@ def workspace(out_dir: str | os.PathLike, prefix: str) -> Iterator[Workspace]:
 
 
 def merge_fragments(
-    *,
     models: list,
-    db,
-    db_path: Path,
-    image_dir: Path,
-    work: Path,
-    names: list[str],
-    features: list[ImageFeatures],
-    image_ids: list[int],
-    cameras: list,
-    similarity: np.ndarray | None,
+    ws: Workspace,
+    images: ImageSet,
     matched: set[tuple[int, int]],
     options: BuildOptions,
     timer: Timer,
-    candidates: set[str] | None = None,
-    capture_gap: Callable[[int, int], int | None] | None = None,
 ) -> tuple[list, MergeReport]:
-    """Re-match across fragment boundaries and continue the largest model (merge.py).
-    `candidates`: the photos that should be in the model (default: all)."""
-    want = set(names) if candidates is None else candidates
+    """Re-match across fragment boundaries and continue the largest model (merge.py), until
+    every photo of `images` is in it or `options.merge_rounds` are done. `matched`: the
+    pairs matched so far, updated."""
     # COLMAP lets models overlap (max_model_overlap): one whose photos are in the main model
     # already is no fragment
     models = _drop_covered(models)
-    report = MergeReport(
-        fragments_before=len(models),
-        fragments_after=len(models),
-        registered_before=models[0].num_reg_images() if models else 0,
-        registered_after=models[0].num_reg_images() if models else 0,
-        pairs_added=0,
-        verified_added=0,
-        rounds=0,
-    )
+    n = models[0].num_reg_images() if models else 0
+    report = MergeReport(len(models), len(models), n, n, pairs_added=0, verified_added=0, rounds=0)
     for rnd in range(options.merge_rounds):
         main = registered_names(models[0])
-        if len(models) <= 1 and want <= main:
+        if len(models) <= 1 and set(images.names) <= main:
             break
-        pairs = boundary_pairs(names, main, similarity, matched, window=2 * options.pairs.window)
-        # only photos we still want placed drive new pairs
-        pairs = [(i, j) for i, j in pairs if names[i] in want and names[j] in want]
+        pairs = boundary_pairs(
+            images.names, main, images.similarity, matched, window=2 * options.pairs.window
+        )
         report.rounds = rnd + 1
         with timer.stage("merging"):
             step = timer.counter("merging", len(pairs))
-            results, verified = match_and_store(
-                db, pairs, features, image_ids, cameras, options.match, step, capture_gap
-            )
+            results, verified = match_and_store(ws.db, pairs, images, options.match, step)
             matched.update(pairs)
             report.pairs_added += len(pairs)
             report.verified_added += verified
             # Continuing the model costs a global bundle adjustment; it is only worth it
             # when some outside photo now has a link strong enough to register from.
             strong = options.mapper.abs_pose_min_num_inliers
-            useful = sum(
-                1
-                for r in results
-                if r.num_inliers >= strong and ((names[r.i] in main) != (names[r.j] in main))
-            )
-            if useful == 0:
+            if not _links_out(results, images.names, main, strong):
                 break
-            seed_dir = work / f"merge{rnd}" / "input"
-            write_model(models[0], seed_dir)
             before = models[0].num_reg_images()
-            new_models = run_mapper(
-                db_path, image_dir, work / f"merge{rnd}" / "out", options.mapper, seed_dir
-            )
+            new_models = continue_model(models[0], ws, ws.work / f"merge{rnd}", options.mapper)
         if new_models and new_models[0].num_reg_images() >= before:
             models = _drop_covered(new_models)
         if models[0].num_reg_images() == before and verified == 0:
@@ -257,6 +238,20 @@ def merge_fragments(
     report.fragments_after = len(models)
     report.registered_after = models[0].num_reg_images()
     return models, report
+
+
+def _links_out(results: list[PairResult], names: list[str], main: set[str], strong: int) -> bool:
+    """Whether some verified pair this strong links a photo of `main` to one outside it."""
+    return any(
+        r.num_inliers >= strong and ((names[r.i] in main) != (names[r.j] in main)) for r in results
+    )
+
+
+def continue_model(rec, ws: Workspace, root: Path, options: MapperOptions) -> list:
+    """The incremental mapper continuing `rec` with the database's other photos (root/input:
+    the model it starts from, root/out: what it writes)."""
+    write_model(rec, root / "input")
+    return run_mapper(ws.db_path, ws.image_dir, root / "out", options, root / "input")
 
 
 def _drop_covered(models: list) -> list:
@@ -311,17 +306,12 @@ def build_map(
                 retrieval = RetrievalIndex.learn([f.descriptors for f in features])
                 retrieval.add(names, [f.descriptors for f in features])
                 similarity = retrieval.scores(retrieval.vectors)
+            images = ImageSet(names, features, image_ids, cameras, similarity)
 
             with timer.stage("matching"):
                 pairs = select_pairs(len(features), options.pairs, similarity)
                 _, verified = match_and_store(
-                    db,
-                    pairs,
-                    features,
-                    image_ids,
-                    cameras,
-                    options.match,
-                    timer.counter("matching", len(pairs)),
+                    db, pairs, images, options.match, timer.counter("matching", len(pairs))
                 )
             matched = set(pairs)
 
@@ -337,21 +327,7 @@ def build_map(
             if options.merge_rounds > 0 and (
                 len(models) > 1 or models[0].num_reg_images() < len(features)
             ):
-                models, merge_report = merge_fragments(
-                    models=models,
-                    db=db,
-                    db_path=db_path,
-                    image_dir=image_dir,
-                    work=work,
-                    names=names,
-                    features=features,
-                    image_ids=image_ids,
-                    cameras=cameras,
-                    similarity=similarity,
-                    matched=matched,
-                    options=options,
-                    timer=timer,
-                )
+                models, merge_report = merge_fragments(models, ws, images, matched, options, timer)
                 verified += merge_report.verified_added
 
             with timer.stage("georeferencing"):

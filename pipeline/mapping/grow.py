@@ -22,7 +22,7 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,15 +35,15 @@ from pipeline.mapping.assemble import (
     ProgressFn,
     Timer,
     write_bundle,
-    write_model,
 )
 from pipeline.mapping.build import (
     BuildError,
     BuildOptions,
+    ImageSet,
+    continue_model,
     match_and_store,
     merge_fragments,
     resolve_photos,
-    run_mapper,
     stage_images,
     workspace,
 )
@@ -141,8 +141,8 @@ def grow_map(
     timer = Timer(progress)
     warnings: list[str] = []
     with workspace(out_dir, "indoornav-grow-") as ws:
-        work, db_path = ws.work, ws.db_path
-        shutil.copyfile(bundle.database_path, db_path)
+        work = ws.work
+        shutil.copyfile(bundle.database_path, ws.db_path)
         db = ws.open_database()
         old_rec = bundle.reconstruction()
         old_centres = camera_centres(old_rec)
@@ -203,17 +203,11 @@ def grow_map(
                 # new photos know their walk order; a map photo's distance to them does not
                 return abs(i - j) if i >= M and j >= M else None
 
+            all_names = old_list + [f.name for f in new]
+            images = ImageSet(all_names, feats, ids, cams, capture_gap=capture_gap)
             with timer.stage("matching"):
-                results, verified = match_and_store(
-                    db,
-                    pairs,
-                    feats,
-                    ids,
-                    cams,
-                    bo.match,
-                    timer.counter("matching", len(pairs)),
-                    capture_gap,
-                )
+                step = timer.counter("matching", len(pairs))
+                results, verified = match_and_store(db, pairs, images, bo.match, step)
             linked = {
                 r.j - M
                 for r in results
@@ -227,11 +221,8 @@ def grow_map(
                 )
 
             with timer.stage("mapping"):
-                image_dir = ws.image_dir
-                stage_images(new, image_dir)
-                seed_dir = work / "input"
-                write_model(old_rec, seed_dir)
-                models = run_mapper(db_path, image_dir, work / "sparse", bo.mapper, seed_dir)
+                stage_images(new, ws.image_dir)
+                models = continue_model(old_rec, ws, work, bo.mapper)
             new_names = {f.name for f in new}
             if not models or not (registered_names(models[0]) & new_names):
                 raise GrowError(
@@ -240,7 +231,6 @@ def grow_map(
                 )
             if bo.merge_rounds > 0 and not new_names <= registered_names(models[0]):
                 # the new photos that did not register get a boundary re-match, like a build
-                all_names = old_list + [f.name for f in new]
                 sim = np.full((len(all_names), len(all_names)), -np.inf, np.float32)
                 for n, k in opos.items():
                     if n in col:
@@ -248,21 +238,7 @@ def grow_map(
                         sim[k, M:] = sim_new_old[:, col[n]]
                 sim[M:, M:] = sim_new_new
                 models, merge_report = merge_fragments(
-                    models=models,
-                    db=db,
-                    db_path=db_path,
-                    image_dir=image_dir,
-                    work=work,
-                    names=all_names,
-                    features=feats,
-                    image_ids=ids,
-                    cameras=cams,
-                    similarity=sim,
-                    matched=set(pairs),
-                    options=bo,
-                    timer=timer,
-                    candidates=set(all_names),
-                    capture_gap=capture_gap,
+                    models, ws, replace(images, similarity=sim), set(pairs), bo, timer
                 )
                 verified += merge_report.verified_added
             else:
