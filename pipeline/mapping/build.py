@@ -3,8 +3,9 @@
     summary = build_map(photos_dir, out_dir, gcp="gcp.csv")
 
 features (Ray) -> retrieval -> pairs -> matching (Ray) -> database -> mapper -> merge
--> geo-referencing -> bundle (docs/map_bundle.md). The bundle directory is written under a
-temporary name and renamed when complete, so a failed build leaves nothing half-done.
+-> geo-referencing -> bundle (assemble.py, docs/map_bundle.md). The bundle directory is
+written under a temporary name and renamed when complete, so a failed build leaves nothing
+half-done.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pipeline.mapping.assemble import (
     write_model,
 )
 from pipeline.mapping.features import (
+    ExtractionResult,
     FeatureOptions,
     ImageFeatures,
     extract_features,
@@ -280,88 +282,129 @@ def build_map(
     items = resolve_photos(photos)
     gcps: list[GCP] | None = read_gcp_csv(gcp) if gcp else None  # bad CSV fails early
     timer = Timer(progress)
-    warnings: list[str] = []
-    with workspace(out_dir, "indoornav-build-") as ws:
-        work = ws.work
-        with parallel.session() as ray_info, parallel.track_nodes() as tasks_by_node:
-            with timer.stage("features"):
-                ext = extract_features(
-                    items, options.features, progress=timer.counter("features", len(items))
-                )
-            features = ext.features
-            if len(features) < 2:
-                raise BuildError(
-                    f"only {len(features)} of {len(items)} photos could be read: "
-                    + "; ".join(f"{f.name}: {f.reason}" for f in ext.failures[:5])
-                )
-            names = [f.name for f in features]
-            image_dir = ws.image_dir
-            stage_images(features, image_dir)
-            db_path = ws.db_path
-            db = ws.open_database()
-            image_ids, groups = dbm.add_images(db, features, options.camera)
-            cameras = dbm.cameras_by_image(db, image_ids)
+    with (
+        workspace(out_dir, "indoornav-build-") as ws,
+        parallel.session() as ray_info,
+        parallel.track_nodes() as tasks_by_node,
+    ):
+        ext = _extract(items, options, timer)
+        images, groups = _add_photos(ws, ext.features, options.camera)
+        retrieval, images.similarity = _learn_retrieval(images, timer)
+        matched = _match(ws, images, options, timer)
+        models = _map(ws, images, matched, options, timer)
+        first_pass = len(models)
+        models, merge = _merge(models, ws, images, matched, options, timer)
+        with timer.stage("georeferencing"):
+            geo = georeference(models[0], gcps, options.georef)
+        ray = RayReport(
+            ray_info.address or "local", ray_info.num_cpus, tasks_by_node, parallel.node_names()
+        )
+        report = BuildReport(
+            ray=ray,
+            photos_given=len(items),
+            features_per_photo_median=int(np.median([len(f.keypoints) for f in ext.features])),
+            fragments_first_pass=first_pass,
+            merge=merge,
+            other_fragments=[(m.num_reg_images(), m.num_points3D()) for m in models[1:]],
+        )
+        contents = BundleContents(
+            kind="build",
+            models=models,
+            georef=geo,
+            camera_groups=groups,
+            photos=[n for n, _ in items],
+            failed={f.name for f in ext.failures},
+            failures=ext.failures,
+            retrieval=retrieval,
+            pairs_matched=len(matched.pairs),
+            pairs_verified=matched.verified,
+            report=report,
+            gcp=gcp,
+            options=options,
+            warnings=list(geo.warnings),
+            timer=timer,
+        )
+        return write_bundle(contents, ws)
 
-            with timer.stage("retrieval"):
-                retrieval = RetrievalIndex.learn([f.descriptors for f in features])
-                retrieval.add(names, [f.descriptors for f in features])
-                similarity = retrieval.scores(retrieval.vectors)
-            images = ImageSet(names, features, image_ids, cameras, similarity)
 
-            with timer.stage("matching"):
-                pairs = select_pairs(len(features), options.pairs, similarity)
-                _, verified = match_and_store(
-                    db, pairs, images, options.match, timer.counter("matching", len(pairs))
-                )
-            matched = set(pairs)
+def _extract(items: list[tuple[str, str]], options: BuildOptions, timer: Timer) -> ExtractionResult:
+    with timer.stage("features"):
+        ext = extract_features(
+            items, options.features, progress=timer.counter("features", len(items))
+        )
+    if len(ext.features) < 2:
+        raise BuildError(
+            f"only {len(ext.features)} of {len(items)} photos could be read: "
+            + "; ".join(f"{f.name}: {f.reason}" for f in ext.failures[:5])
+        )
+    return ext
 
-            with timer.stage("mapping"):
-                models = run_mapper(db_path, image_dir, work / "sparse", options.mapper)
-            if not models:
-                raise BuildError(
-                    f"no model could be built from {len(features)} photos "
-                    f"({verified} of {len(pairs)} pairs verified): too little overlap"
-                )
-            fragments_first = len(models)
-            merge_report = None
-            if options.merge_rounds > 0 and (
-                len(models) > 1 or models[0].num_reg_images() < len(features)
-            ):
-                models, merge_report = merge_fragments(models, ws, images, matched, options, timer)
-                verified += merge_report.verified_added
 
-            with timer.stage("georeferencing"):
-                geo = georeference(models[0], gcps, options.georef)
-            warnings += geo.warnings
+def _add_photos(
+    ws: Workspace, features: list[ImageFeatures], camera: dbm.CameraSpec | None
+) -> tuple[ImageSet, dict[tuple, int]]:
+    """Staged for COLMAP, and in the bundle's database (one camera per EXIF group)."""
+    stage_images(features, ws.image_dir)
+    db = ws.open_database()
+    image_ids, groups = dbm.add_images(db, features, camera)
+    cameras = dbm.cameras_by_image(db, image_ids)
+    return ImageSet([f.name for f in features], features, image_ids, cameras), groups
 
-            report = BuildReport(
-                ray=RayReport(
-                    address=ray_info.address or "local",
-                    cpus=ray_info.num_cpus,
-                    tasks_by_node=tasks_by_node,
-                    nodes=parallel.node_names(),
-                ),
-                photos_given=len(items),
-                features_per_photo_median=int(np.median([len(f.keypoints) for f in features])),
-                fragments_first_pass=fragments_first,
-                merge=merge_report,
-                other_fragments=[(m.num_reg_images(), m.num_points3D()) for m in models[1:]],
-            )
-            contents = BundleContents(
-                kind="build",
-                models=models,
-                georef=geo,
-                camera_groups=groups,
-                photos=[n for n, _ in items],
-                failed={f.name for f in ext.failures},
-                failures=ext.failures,
-                retrieval=retrieval,
-                pairs_matched=len(matched),
-                pairs_verified=verified,
-                report=report,
-                gcp=gcp,
-                options=options,
-                warnings=warnings,
-                timer=timer,
-            )
-            return write_bundle(contents, ws)
+
+def _learn_retrieval(images: ImageSet, timer: Timer) -> tuple[RetrievalIndex, np.ndarray]:
+    """The map's own vocabulary, every photo's vector, and their similarities."""
+    with timer.stage("retrieval"):
+        descriptors = [f.descriptors for f in images.features]
+        retrieval = RetrievalIndex.learn(descriptors)
+        retrieval.add(images.names, descriptors)
+        return retrieval, retrieval.scores(retrieval.vectors)
+
+
+@dataclass
+class Matched:
+    """The pairs of a build matched so far (merging adds to them)."""
+
+    pairs: set[tuple[int, int]]
+    verified: int  # how many of them were verified
+
+
+def _match(ws: Workspace, images: ImageSet, options: BuildOptions, timer: Timer) -> Matched:
+    """The pairs chosen (pairs.py), matched and verified."""
+    with timer.stage("matching"):
+        pairs = select_pairs(len(images.names), options.pairs, images.similarity)
+        step = timer.counter("matching", len(pairs))
+        _, verified = match_and_store(ws.db, pairs, images, options.match, step)
+    return Matched(set(pairs), verified)
+
+
+def _map(
+    ws: Workspace, images: ImageSet, matched: Matched, options: BuildOptions, timer: Timer
+) -> list:
+    """The mapper's models, largest first; at least one."""
+    with timer.stage("mapping"):
+        models = run_mapper(ws.db_path, ws.image_dir, ws.work / "sparse", options.mapper)
+    if not models:
+        raise BuildError(
+            f"no model could be built from {len(images.names)} photos "
+            f"({matched.verified} of {len(matched.pairs)} pairs verified): too little overlap"
+        )
+    return models
+
+
+def _merge(
+    models: list,
+    ws: Workspace,
+    images: ImageSet,
+    matched: Matched,
+    options: BuildOptions,
+    timer: Timer,
+) -> tuple[list, MergeReport | None]:
+    """Fragments joined and photos left out placed (merge_fragments), if there are any."""
+    if not (
+        options.merge_rounds > 0
+        and (len(models) > 1 or models[0].num_reg_images() < len(images.names))
+    ):
+        return models, None
+    models, report = merge_fragments(models, ws, images, matched.pairs, options, timer)
+    matched.verified += report.verified_added
+    return models, report
