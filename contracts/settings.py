@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
@@ -74,6 +75,11 @@ class Settings(BaseSettings):
     # `localize_burst`; 0 turns it off.
     localize_rate_per_min: float = 60.0
     localize_burst: int = 10
+    # The reverse proxies in front of the services: addresses or networks, comma-separated
+    # ("10.0.0.5, 10.1.0.0/16"). A request whose direct peer is one of them is taken to be
+    # from the client its X-Forwarded-For names (the nearest address not itself a proxy);
+    # from any other peer the header is ignored. Empty: no proxy is trusted.
+    trusted_proxies: str = ""
     # Origins the web client may be served from when it is not served by the gateway
     # itself (comma-separated, e.g. "https://nav.example.org"; "*" for any).
     cors_origins: str = ""
@@ -85,6 +91,17 @@ class Settings(BaseSettings):
         raw = v.get_secret_value() if isinstance(v, SecretStr) else v
         return None if raw is None or not str(raw).strip() else v
 
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxies_parse(cls, v: str) -> str:
+        for item in v.split(","):
+            if item.strip():
+                try:
+                    ipaddress.ip_network(item.strip(), strict=False)
+                except ValueError:
+                    raise ValueError(f"not an address or network: {item.strip()!r}") from None
+        return v
+
     @property
     def scratch(self) -> Path:
         return self.work_dir if self.work_dir is not None else self.home / "work"
@@ -92,6 +109,14 @@ class Settings(BaseSettings):
     @property
     def cors_origin_list(self) -> list[str]:
         return [o.strip().rstrip("/") for o in self.cors_origins.split(",") if o.strip()]
+
+    @property
+    def trusted_proxy_networks(self) -> list[ipaddress.IPv4Network | ipaddress.IPv6Network]:
+        return [
+            ipaddress.ip_network(p.strip(), strict=False)
+            for p in self.trusted_proxies.split(",")
+            if p.strip()
+        ]
 
 
 class InsecureSettings(RuntimeError):

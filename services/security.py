@@ -12,10 +12,15 @@ Roles, from the request's credentials (`Authorization: Bearer <token>`, `X-API-K
 development at startup, the early checks of `Guard` (credentials and size of the
 bodies that are large, before they are read; content types), CORS for the web client,
 and 503 answers when the store or Redis cannot be reached.
+
+The rate limit on /localize is one bucket per client shared by every replica, in Redis
+(`SharedRateLimiter`); the client is the direct peer, or the address X-Forwarded-For
+names when that peer is a trusted proxy (INDOORNAV_TRUSTED_PROXIES; `client_address`).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
 import secrets
@@ -32,6 +37,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from redis.backoff import NoBackoff
+from redis.retry import Retry
 
 from contracts.queue import QueueUnavailable
 from contracts.settings import Settings, get_settings, require_safe_settings
@@ -121,7 +128,8 @@ Public = Depends(require("public"))
 
 class RateLimiter:
     """A token bucket per client, in this process (bounded: the least recently seen
-    clients are forgotten first). With several replicas each limits on its own."""
+    clients are forgotten first). With several replicas each limits on its own: used
+    when no Redis is configured, and while Redis does not answer (`SharedRateLimiter`)."""
 
     def __init__(self, per_minute: float, burst: int, max_clients: int = 50_000):
         self.rate = per_minute / 60.0
@@ -147,7 +155,127 @@ class RateLimiter:
         return wait
 
 
-_limiters: dict[tuple[float, int], RateLimiter] = {}
+# GCRA (the generic cell rate algorithm): the token bucket above kept as one number per
+# client, the time at which its bucket is full again ("theoretical arrival time", TAT).
+# A request at `now` goes ahead when TAT - now <= tolerance (burst - 1 intervals), and
+# moves TAT one interval on; else it is refused, and may go ahead in TAT - now - tolerance.
+# One script: atomic, however many replicas ask at once; Redis's clock, not theirs.
+# KEYS[1] the client's key; ARGV interval and tolerance in microseconds. Returns the
+# microseconds to wait (0: go ahead).
+_GCRA = """
+local t = redis.call('TIME')
+local now = tonumber(t[1]) * 1000000 + tonumber(t[2])
+local interval = tonumber(ARGV[1])
+local tolerance = tonumber(ARGV[2])
+local tat = tonumber(redis.call('GET', KEYS[1]) or now)
+if tat < now then tat = now end
+local early = tat - now - tolerance
+if early > 0 then return math.ceil(early) end
+tat = tat + interval
+redis.call('SET', KEYS[1], string.format('%d', tat), 'PX', math.ceil((tat - now) / 1000) + 1)
+return 0
+"""
+
+
+class SharedRateLimiter:
+    """The same limit as `RateLimiter` (bursts of `burst`, then `per_minute`), one bucket
+    per client in Redis, so that N replicas together allow what one would. While Redis
+    does not answer, this process's own bucket stands in (each replica then limits alone,
+    as before): neither is every query refused nor is the limit dropped. The client is
+    kept no longer than its bucket takes to fill."""
+
+    RETRY_REDIS_S = 5.0
+
+    def __init__(self, url: str, per_minute: float, burst: int, namespace: str):
+        # Short timeouts, no retries: the limit must never hold a query up for long.
+        self.r = redis.Redis.from_url(
+            url,
+            socket_connect_timeout=0.5,
+            socket_timeout=0.5,
+            retry=Retry(NoBackoff(), 0),
+        )
+        self.interval_us = 60e6 / per_minute
+        self.tolerance_us = self.interval_us * (max(1, burst) - 1)
+        self.namespace = namespace
+        self.local = RateLimiter(per_minute, burst)
+        self._script = self.r.register_script(_GCRA)
+        self._down_until = 0.0
+
+    def take(self, client: str) -> float:
+        """0 when the request may go ahead, else the seconds until it may."""
+        if time.monotonic() >= self._down_until:
+            try:
+                wait_us = self._script(
+                    keys=[f"{self.namespace}:{client}"],
+                    args=[f"{self.interval_us:.0f}", f"{self.tolerance_us:.0f}"],
+                )
+                return int(wait_us) / 1e6
+            except redis.RedisError as exc:
+                self._down_until = time.monotonic() + self.RETRY_REDIS_S
+                log.warning("rate limit: Redis unavailable (%s); this process limits alone", exc)
+        return self.local.take(client)
+
+
+_limiters: dict[tuple, RateLimiter | SharedRateLimiter] = {}
+
+
+def limiter_for(s: Settings, name: str = "localize") -> RateLimiter | SharedRateLimiter:
+    """The limiter of these settings: shared through Redis when one is configured (the
+    keys under the queue's name: one deployment's replicas share them), else this
+    process's own."""
+    key = (name, s.localize_rate_per_min, s.localize_burst, s.redis_url, s.queue_name)
+    limiter = _limiters.get(key)
+    if limiter is None:
+        if s.redis_url:
+            ns = f"indoornav:ratelimit:{s.queue_name}:{name}"
+            made: RateLimiter | SharedRateLimiter = SharedRateLimiter(
+                s.redis_url, s.localize_rate_per_min, s.localize_burst, ns
+            )
+        else:
+            made = RateLimiter(s.localize_rate_per_min, s.localize_burst)
+        limiter = _limiters.setdefault(key, made)
+    return limiter
+
+
+def _ip(text: str) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    """An address of X-Forwarded-For ("1.2.3.4", "1.2.3.4:80", "[::1]:80", "::1")."""
+    text = text.strip().strip('"')
+    if text.startswith("["):
+        text = text[1:].partition("]")[0]
+    elif text.count(":") == 1:
+        text = text.partition(":")[0]
+    try:
+        return ipaddress.ip_address(text)
+    except ValueError:
+        return None
+
+
+def _trusted(ip, networks) -> bool:
+    return ip is not None and any(ip.version == n.version and ip in n for n in networks)
+
+
+def client_address(request: Request, s: Settings | None = None) -> str:
+    """Who sent the request: the direct peer, unless it is a trusted proxy
+    (INDOORNAV_TRUSTED_PROXIES); then X-Forwarded-For is read from the right (each proxy
+    appends the address it was reached from) and the first address that is not a trusted
+    proxy is the client. What stands left of it was written by the client, and is not
+    believed. Run uvicorn with --no-proxy-headers so that the peer is the real one (by
+    default it believes X-Forwarded-For from 127.0.0.1 itself)."""
+    s = s or get_settings()
+    peer = request.client.host if request.client else "unknown"
+    networks = s.trusted_proxy_networks
+    if not networks or not _trusted(_ip(peer), networks):
+        return peer
+    hops = [h for v in request.headers.getlist("x-forwarded-for") for h in v.split(",")]
+    client = peer
+    for hop in reversed(hops):
+        ip = _ip(hop)
+        if ip is None:  # not an address: the last one a trusted proxy vouched for stands
+            break
+        client = str(ip)
+        if not _trusted(ip, networks):
+            break
+    return client
 
 
 def localize_rate_limit(request: Request) -> None:
@@ -155,12 +283,8 @@ def localize_rate_limit(request: Request) -> None:
     s = get_settings()
     if s.localize_rate_per_min <= 0:
         return
-    key = (s.localize_rate_per_min, s.localize_burst)
-    limiter = _limiters.get(key)
-    if limiter is None:
-        limiter = _limiters.setdefault(key, RateLimiter(*key))
-    client = request.client.host if request.client else "unknown"
-    wait = limiter.take(client)
+    client = client_address(request, s)
+    wait = limiter_for(s).take(client)
     if wait > 0:
         raise HTTPException(
             status_code=429,

@@ -279,9 +279,11 @@ def make_server(host: str, port: int):
 
     from services.gateway import create_app
 
+    # proxy_headers off: uvicorn would believe X-Forwarded-For from 127.0.0.1 by itself;
+    # INDOORNAV_TRUSTED_PROXIES says whom the services believe (services/security.py).
     config = uvicorn.Config(
         create_app(), host=host, port=port, log_level="warning",
-        timeout_graceful_shutdown=GRACEFUL_S,
+        timeout_graceful_shutdown=GRACEFUL_S, proxy_headers=False,
     )  # fmt: skip
     exit_on_termination()  # again: importing the services (pycolmap) took SIGTERM over
     return uvicorn.Server(config)
