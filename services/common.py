@@ -9,9 +9,11 @@ next request without a restart, while requests in flight finish on the old one.
 
 from __future__ import annotations
 
+import re
 import shutil
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -23,9 +25,12 @@ from fastapi import Depends, HTTPException
 from contracts.queue import JobQueue, JobRecords, LocalizationStatsRecorder, redis_client
 from contracts.schemas import check_map_id
 from contracts.settings import Settings, get_settings
-from contracts.storage import ObjectStore, open_store
+from contracts.storage import NotFound, ObjectStore, open_store
 
 T = TypeVar("T")
+
+# What a version id may be, before it names a directory (MapVersions.loaded_at).
+_VERSION_ID = re.compile(r"^\d{1,20}$")
 
 
 class NotAvailable(HTTPException):
@@ -71,6 +76,9 @@ class MapVersions:
     _loaded: dict[tuple[str, str], _Loaded] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
     _load_locks: dict[tuple[str, str], threading.Lock] = field(default_factory=dict)
+    # Older versions' objects `loaded_at` keeps, per (map, kind, version).
+    keep_older: int = 2
+    _older: OrderedDict[tuple[str, str, str], Any] = field(default_factory=OrderedDict)
 
     def current(self, map_id: str) -> str | None:
         now = time.monotonic()
@@ -125,6 +133,44 @@ class MapVersions:
             # One assignment: readers see the old or the new version, never a mix.
             self._loaded[key] = _Loaded(version, value)
             return version, value
+
+    def loaded_at(self, map_id: str, version: str, kind: str, load: Callable[[Path, str], T]) -> T:
+        """`load(bundle_dir, version)` of a given version, current or older: for what names
+        its version (a route's instruction photos and minimap), so that it is answered the
+        same after a newer version is published. The current version's object is the one
+        `loaded` keeps; `keep_older` older ones (of all maps) are kept besides, the least
+        recently used going first. 404 when the map is no longer published (deleted) or
+        has no such version. Versions are immutable: an older one is fetched once too."""
+        current = self.require_current(map_id)
+        if version == current:
+            got, value = self.loaded(map_id, kind, load)
+            if got == version:
+                return value
+            # CURRENT moved meanwhile: the asked version is an older one now.
+        missing = HTTPException(status_code=404, detail=f"map {map_id!r} has no version {version}")
+        if not _VERSION_ID.match(version):
+            raise missing
+        key = (map_id, kind, version)
+        with self._lock:
+            hit = self._older.get(key)
+            if hit is not None:
+                self._older.move_to_end(key)
+                return hit
+        with self._lock_for((map_id, f"{kind}@{version}")):
+            with self._lock:
+                hit = self._older.get(key)
+            if hit is not None:
+                return hit
+            try:
+                bundle = self.bundle_dir(map_id, version)
+            except NotFound:
+                raise missing from None
+            value = load(bundle, version)
+            with self._lock:
+                self._older[key] = value
+                while len(self._older) > max(0, self.keep_older):
+                    self._older.popitem(last=False)
+            return value
 
 
 @lru_cache
