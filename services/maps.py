@@ -42,6 +42,7 @@ def photo_keys(store: ObjectStore, map_id: str) -> list[str]:
 
 # --- POIs ------------------------------------------------------------------------------
 
+
 def operator_pois(store: ObjectStore, map_id: str) -> list[PoiPublic]:
     # Beside the versions, not in one: an operator's POIs survive rebuilds.
     return [PoiPublic(**p, source="operator") for p in mapstore.read_pois(store, map_id)]
