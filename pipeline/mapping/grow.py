@@ -23,6 +23,7 @@ import os
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,7 @@ from pipeline.mapping.assemble import (
     BundleContents,
     ProgressFn,
     Timer,
+    Workspace,
     write_bundle,
 )
 from pipeline.mapping.build import (
@@ -47,7 +49,13 @@ from pipeline.mapping.build import (
     stage_images,
     workspace,
 )
-from pipeline.mapping.features import ExifCamera, ImageFeatures, PhotoFailure, extract_features
+from pipeline.mapping.features import (
+    ExifCamera,
+    ExtractionResult,
+    ImageFeatures,
+    PhotoFailure,
+    extract_features,
+)
 from pipeline.mapping.georef import (
     GCP,
     GeorefResult,
@@ -130,161 +138,261 @@ def grow_map(
     bo = options.build
     bundle = mapbundle.load(bundle_dir)
     items = resolve_photos(photos)
-    old_names = [p["name"] for p in bundle.photos]
-    clash = sorted(set(old_names) & {n for n, _ in items})
-    if clash:
-        raise GrowError(
-            f"{len(clash)} photo names are already in the map ({', '.join(clash[:3])}...): "
-            "rename the new photos"
-        )
+    _refuse_known_names(bundle, items)
     new_gcps: list[GCP] = read_gcp_csv(gcp) if gcp else []
     timer = Timer(progress)
-    warnings: list[str] = []
     with workspace(out_dir, "indoornav-grow-") as ws:
-        work = ws.work
         shutil.copyfile(bundle.database_path, ws.db_path)
-        db = ws.open_database()
+        ws.open_database()
         old_rec = bundle.reconstruction()
         old_centres = camera_centres(old_rec)
         with parallel.session():
-            with timer.stage("features"):
-                ext = extract_features(
-                    items, bo.features, progress=timer.counter("features", len(items))
-                )
+            ext = _extract_new(items, bo, timer)
             new = ext.features
-            if not new:
-                raise GrowError("none of the new photos could be read")
-            groups = _groups_from_cameras(bundle.cameras)
-            new_ids, groups = dbm.add_images(db, new, bo.camera, existing=groups)
-
+            existing = _groups_from_cameras(bundle.cameras)
+            new_ids, groups = dbm.add_images(ws.db, new, bo.camera, existing=existing)
             # map photos, in capture order, that are registered: the matching partners
-            id_by_name = {im.name: im.image_id for im in db.read_all_images()}
-            reg_old = [n for n in old_names if n in old_centres]
-            with timer.stage("retrieval"):
-                ridx = bundle.retrieval()
-                new_vecs = np.stack([ridx.describe(f.descriptors) for f in new])
-                sim_new_old = new_vecs @ ridx.vectors.T  # rows: new, cols: ridx.names
-                sim_new_new = new_vecs @ new_vecs.T
-            col = {n: k for k, n in enumerate(ridx.names)}
-
-            # local index space: [old candidates..., new...]
-            old_pick: dict[str, None] = {}
-            cross: set[tuple[str, int]] = set()  # (old name, new index)
-            for a in range(len(new)):
-                top = np.argsort(-sim_new_old[a])[: options.k_map]
-                for c in top:
-                    cross.add((ridx.names[c], a))
-            if reg_old:
-                spread = [
-                    reg_old[int(k)]
-                    for k in np.linspace(0, len(reg_old) - 1, min(options.spread, len(reg_old)))
-                ]
-                for a in range(0, len(new), max(1, options.rep_every)):
-                    for n in spread:
-                        cross.add((n, a))
-            cross = {(n, a) for n, a in cross if n in id_by_name and n in col}
-            for n, _ in sorted(cross):
-                old_pick[n] = None
-            old_list = list(old_pick)
-            old_feats = _old_features(db, [(n, id_by_name[n]) for n in old_list])
-            feats = old_feats + new
-            ids = [id_by_name[n] for n in old_list] + new_ids
-            cams = dbm.cameras_by_image(db, ids)
-            M = len(old_list)
-            opos = {n: k for k, n in enumerate(old_list)}
-            pairs = {(opos[n], M + a) for n, a in cross}
-            nn = windowed_pairs(len(new), bo.pairs.window) | retrieval_pairs(
-                sim_new_new, bo.pairs.retrieval_k, exclude_within=bo.pairs.window
-            )
-            pairs |= {(M + i, M + j) for i, j in nn}
-            pairs = sorted(pairs)
-
-            def capture_gap(i: int, j: int) -> int | None:
-                # new photos know their walk order; a map photo's distance to them does not
-                return abs(i - j) if i >= M and j >= M else None
-
-            all_names = old_list + [f.name for f in new]
-            images = ImageSet(all_names, feats, ids, cams, capture_gap=capture_gap)
-            with timer.stage("matching"):
-                step = timer.counter("matching", len(pairs))
-                results, verified = match_and_store(db, pairs, images, bo.match, step)
-            linked = {
-                r.j - M
-                for r in results
-                if r.i < M <= r.j and r.num_inliers >= options.min_connect_inliers
-            }
-            if not linked:
-                raise GrowError(
-                    f"the new photo set does not connect to the map: none of its {len(new)} "
-                    f"photos shares {options.min_connect_inliers}+ verified matches with the "
-                    "map's photos; the map is unchanged"
-                )
-
-            with timer.stage("mapping"):
-                stage_images(new, ws.image_dir)
-                models = continue_model(old_rec, ws, work, bo.mapper)
-            new_names = {f.name for f in new}
-            if not models or not (registered_names(models[0]) & new_names):
-                raise GrowError(
-                    f"none of the {len(new)} new photos could be registered in the map "
-                    "(they match it only weakly); the map is unchanged"
-                )
-            if bo.merge_rounds > 0 and not new_names <= registered_names(models[0]):
-                # the new photos that did not register get a boundary re-match, like a build
-                sim = np.full((len(all_names), len(all_names)), -np.inf, np.float32)
-                for n, k in opos.items():
-                    if n in col:
-                        sim[M:, k] = sim_new_old[:, col[n]]
-                        sim[k, M:] = sim_new_old[:, col[n]]
-                sim[M:, M:] = sim_new_new
-                models, merge_report = merge_fragments(
-                    models, ws, replace(images, similarity=sim), set(pairs), bo, timer
-                )
-                verified += merge_report.verified_added
-            else:
-                merge_report = None
-            rec = models[0]
-
+            reg_old = [p["name"] for p in bundle.photos if p["name"] in old_centres]
+            sims = _retrieve(bundle, new, timer)
+            joint = _joint_photos(ws.db, reg_old, new, new_ids, sims, options)
+            verified, linked = _match_with_map(ws, joint, options, timer)
+            models = _continue_map(ws, old_rec, new, bo, timer)
+            models, merge = _merge_new(models, ws, joint, sims, bo, timer)
+            verified += merge.verified_added if merge else 0
+            warnings: list[str] = []
             with timer.stage("georeferencing"):
-                geo = _back_to_map_frame(rec, old_centres, bundle, new_gcps, bo, warnings)
-
-            # retrieval index of the grown map: old vectors kept, new ones added
-            full = RetrievalIndex(ridx.words, list(ridx.names), ridx.vectors)
-            full.add([f.name for f in new], [f.descriptors for f in new])
-            old_failed = {p["name"] for p in bundle.photos if p["state"] == "failed"}
-            old_failures = [
-                PhotoFailure(f["name"], f["reason"])
-                for f in bundle.failures
-                if not f["reason"].startswith("unregistered")
-            ]
-            report = GrowReport(
-                grown_from=bundle.manifest.get("version") or os.fspath(bundle.root),
-                photos_new=len(items),
-                pairs_new_map=sum(1 for i, j in pairs if i < M <= j),
-                pairs_new_new=sum(1 for i, j in pairs if i >= M),
-                new_photos_linked=len(linked),
-                merge=merge_report,
-            )
+                geo = _back_to_map_frame(models[0], old_centres, bundle, new_gcps, bo, warnings)
             contents = BundleContents(
                 kind="grow",
                 models=models,
                 georef=geo,
                 camera_groups=groups,
                 photos=[p["name"] for p in bundle.photos] + [n for n, _ in items],
-                failed=old_failed | {f.name for f in ext.failures},
-                failures=old_failures + ext.failures,
-                retrieval=full,
-                pairs_matched=len(pairs),
+                failed=_old_failed(bundle) | {f.name for f in ext.failures},
+                failures=_old_failures(bundle) + ext.failures,
+                retrieval=_grown_index(sims.index, new),
+                pairs_matched=len(joint.pairs),
                 pairs_verified=verified,
-                report=report,
-                gcp=_combined_gcp_csv(bundle, new_gcps, work),
+                report=_grow_report(bundle, len(items), joint, len(linked), merge),
+                gcp=_combined_gcp_csv(bundle, new_gcps, ws.work),
                 options=bo,
                 warnings=warnings,
                 timer=timer,
             )
             summary = write_bundle(contents, ws)
-            summary.registered_new = len(registered_names(rec) & new_names)
+            summary.registered_new = len(registered_names(models[0]) & {f.name for f in new})
             return summary
+
+
+def _refuse_known_names(bundle: mapbundle.MapBundle, items: list[tuple[str, str]]) -> None:
+    clash = sorted({p["name"] for p in bundle.photos} & {n for n, _ in items})
+    if clash:
+        raise GrowError(
+            f"{len(clash)} photo names are already in the map ({', '.join(clash[:3])}...): "
+            "rename the new photos"
+        )
+
+
+def _extract_new(
+    items: list[tuple[str, str]], options: BuildOptions, timer: Timer
+) -> ExtractionResult:
+    with timer.stage("features"):
+        ext = extract_features(
+            items, options.features, progress=timer.counter("features", len(items))
+        )
+    if not ext.features:
+        raise GrowError("none of the new photos could be read")
+    return ext
+
+
+@dataclass
+class _Similarity:
+    """Retrieval scores of the new photos, against the map's photos and each other."""
+
+    index: RetrievalIndex  # the map's
+    new_old: np.ndarray  # rows: new photos, columns: index.names
+    new_new: np.ndarray
+
+
+def _retrieve(bundle: mapbundle.MapBundle, new: list[ImageFeatures], timer: Timer) -> _Similarity:
+    with timer.stage("retrieval"):
+        index = bundle.retrieval()
+        vectors = np.stack([index.describe(f.descriptors) for f in new])
+        return _Similarity(index, vectors @ index.vectors.T, vectors @ vectors.T)
+
+
+@dataclass
+class _Joint:
+    """The photos a grow matches, in one index space: the map photos taking part first
+    (`n_old` of them), then every new photo; `pairs` index it."""
+
+    images: ImageSet
+    n_old: int
+    pairs: list[tuple[int, int]]
+
+
+def _walk_gap(n_old: int, i: int, j: int) -> int | None:
+    # new photos know their walk order; a map photo's distance to them does not
+    return abs(i - j) if i >= n_old and j >= n_old else None
+
+
+def _joint_photos(
+    db,
+    reg_old: list[str],
+    new: list[ImageFeatures],
+    new_ids: list[int],
+    sims: _Similarity,
+    options: GrowOptions,
+) -> _Joint:
+    """The map photos worth matching with the new ones (cross pairs), and every pair:
+    new-map and new-new (windowed + retrieval, as a build); never map-map."""
+    id_by_name = {im.name: im.image_id for im in db.read_all_images()}
+    col = {n: k for k, n in enumerate(sims.index.names)}
+    cross = {
+        (n, a) for n, a in _cross_pairs(sims, reg_old, options) if n in id_by_name and n in col
+    }
+    old_list = list(dict.fromkeys(n for n, _ in sorted(cross)))
+    feats = _old_features(db, [(n, id_by_name[n]) for n in old_list]) + new
+    ids = [id_by_name[n] for n in old_list] + new_ids
+    M = len(old_list)
+    images = ImageSet(
+        old_list + [f.name for f in new],
+        feats,
+        ids,
+        dbm.cameras_by_image(db, ids),
+        capture_gap=partial(_walk_gap, M),
+    )
+    opos = {n: k for k, n in enumerate(old_list)}
+    pairs = {(opos[n], M + a) for n, a in cross}
+    bp = options.build.pairs
+    nn = windowed_pairs(len(new), bp.window) | retrieval_pairs(
+        sims.new_new, bp.retrieval_k, exclude_within=bp.window
+    )
+    pairs |= {(M + i, M + j) for i, j in nn}
+    return _Joint(images, M, sorted(pairs))
+
+
+def _cross_pairs(
+    sims: _Similarity, reg_old: list[str], options: GrowOptions
+) -> set[tuple[str, int]]:
+    """(map photo, new photo index): each new photo with its `k_map` most similar map photos,
+    every `rep_every`-th with `spread` map photos spread over the map's capture order."""
+    names = sims.index.names
+    cross: set[tuple[str, int]] = set()
+    for a in range(len(sims.new_old)):
+        for c in np.argsort(-sims.new_old[a])[: options.k_map]:
+            cross.add((names[c], a))
+    if reg_old:
+        n_spread = min(options.spread, len(reg_old))
+        spread = [reg_old[int(k)] for k in np.linspace(0, len(reg_old) - 1, n_spread)]
+        for a in range(0, len(sims.new_old), max(1, options.rep_every)):
+            for n in spread:
+                cross.add((n, a))
+    return cross
+
+
+def _match_with_map(
+    ws: Workspace, joint: _Joint, options: GrowOptions, timer: Timer
+) -> tuple[int, set[int]]:
+    """Matched and verified: (how many verified, the new photos linked to the map)."""
+    with timer.stage("matching"):
+        step = timer.counter("matching", len(joint.pairs))
+        results, verified = match_and_store(
+            ws.db, joint.pairs, joint.images, options.build.match, step
+        )
+    M = joint.n_old
+    linked = {
+        r.j - M for r in results if r.i < M <= r.j and r.num_inliers >= options.min_connect_inliers
+    }
+    if not linked:
+        raise GrowError(
+            "the new photo set does not connect to the map: none of its "
+            f"{len(joint.images.names) - M} photos shares {options.min_connect_inliers}+ "
+            "verified matches with the map's photos; the map is unchanged"
+        )
+    return verified, linked
+
+
+def _continue_map(
+    ws: Workspace, old_rec, new: list[ImageFeatures], options: BuildOptions, timer: Timer
+) -> list:
+    """The map's model continued with the new photos; some of them registered."""
+    with timer.stage("mapping"):
+        stage_images(new, ws.image_dir)
+        models = continue_model(old_rec, ws, ws.work, options.mapper)
+    if not models or not (registered_names(models[0]) & {f.name for f in new}):
+        raise GrowError(
+            f"none of the {len(new)} new photos could be registered in the map "
+            "(they match it only weakly); the map is unchanged"
+        )
+    return models
+
+
+def _merge_new(
+    models: list,
+    ws: Workspace,
+    joint: _Joint,
+    sims: _Similarity,
+    options: BuildOptions,
+    timer: Timer,
+) -> tuple[list, MergeReport | None]:
+    """The new photos that did not register get a boundary re-match, like a build."""
+    new_names = set(joint.images.names[joint.n_old :])
+    if options.merge_rounds <= 0 or new_names <= registered_names(models[0]):
+        return models, None
+    images = replace(joint.images, similarity=_joint_similarity(joint, sims))
+    return merge_fragments(models, ws, images, set(joint.pairs), options, timer)
+
+
+def _joint_similarity(joint: _Joint, sims: _Similarity) -> np.ndarray:
+    """Retrieval scores in the joint index space; -inf between two map photos."""
+    n, M = len(joint.images.names), joint.n_old
+    col = {name: k for k, name in enumerate(sims.index.names)}
+    sim = np.full((n, n), -np.inf, np.float32)
+    for k, name in enumerate(joint.images.names[:M]):
+        if name in col:
+            sim[M:, k] = sims.new_old[:, col[name]]
+            sim[k, M:] = sims.new_old[:, col[name]]
+    sim[M:, M:] = sims.new_new
+    return sim
+
+
+def _grown_index(index: RetrievalIndex, new: list[ImageFeatures]) -> RetrievalIndex:
+    """The map's retrieval index with the new photos added (its vocabulary kept)."""
+    full = RetrievalIndex(index.words, list(index.names), index.vectors)
+    full.add([f.name for f in new], [f.descriptors for f in new])
+    return full
+
+
+def _old_failed(bundle: mapbundle.MapBundle) -> set[str]:
+    return {p["name"] for p in bundle.photos if p["state"] == "failed"}
+
+
+def _old_failures(bundle: mapbundle.MapBundle) -> list[PhotoFailure]:
+    """The map's failures but the unregistered photos: those may register now."""
+    return [
+        PhotoFailure(f["name"], f["reason"])
+        for f in bundle.failures
+        if not f["reason"].startswith("unregistered")
+    ]
+
+
+def _grow_report(
+    bundle: mapbundle.MapBundle,
+    photos_new: int,
+    joint: _Joint,
+    linked: int,
+    merge: MergeReport | None,
+) -> GrowReport:
+    M = joint.n_old
+    return GrowReport(
+        grown_from=bundle.manifest.get("version") or os.fspath(bundle.root),
+        photos_new=photos_new,
+        pairs_new_map=sum(1 for i, j in joint.pairs if i < M <= j),
+        pairs_new_new=sum(1 for i, j in joint.pairs if i >= M),
+        new_photos_linked=linked,
+        merge=merge,
+    )
 
 
 def _back_to_map_frame(
