@@ -22,6 +22,7 @@ from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, HTTPException
 
+from contracts import mapstore
 from contracts.queue import JobQueue, JobRecords, LocalizationStatsRecorder, redis_client
 from contracts.schemas import check_map_id
 from contracts.settings import Settings, get_settings
@@ -85,7 +86,7 @@ class MapVersions:
         hit = self._current.get(map_id)
         if hit is not None and now - hit[0] < self.poll_s:
             return hit[1]
-        version = mapbundle_module().current(self.store, map_id)
+        version = mapstore.current(self.store, map_id)
         self._current[map_id] = (now, version)
         return version
 
@@ -108,7 +109,7 @@ class MapVersions:
                 return dest
             part = dest.with_name(dest.name + ".part")
             shutil.rmtree(part, ignore_errors=True)
-            mapbundle_module().fetch(self.store, map_id, version, part)
+            mapstore.fetch(self.store, map_id, version, part)
             shutil.rmtree(dest, ignore_errors=True)
             part.rename(dest)
             marker.write_text(version)
@@ -219,5 +220,4 @@ def reset_caches() -> None:
 
 
 def map_exists(store: ObjectStore, map_id: str) -> bool:
-    prefix = f"maps/{map_id}/"
-    return next(iter(store.list(prefix)), None) is not None
+    return mapstore.exists(store, map_id)

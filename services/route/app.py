@@ -26,6 +26,7 @@ from typing import Any
 from fastapi import APIRouter, FastAPI, HTTPException
 from fastapi.responses import Response
 
+from contracts import mapstore
 from contracts.schemas import RouteCreate, RouteEndpoint, RoutePublic
 from contracts.settings import Settings, get_settings
 from contracts.storage import ObjectStore
@@ -178,10 +179,7 @@ class PhotoSource:
 
     def _index(self) -> dict[str, str]:
         if self._keys is None:
-            keys = {}
-            for key in self.store.list(f"maps/{self.map_id}/photos/"):
-                keys[key.rsplit("/", 1)[-1]] = key  # sorted keys: later photo sets win
-            self._keys = keys
+            self._keys = mapstore.photo_index(self.store, self.map_id)
         return self._keys
 
     def __call__(self, name: str) -> bytes:
