@@ -123,6 +123,63 @@ def _check_gcp(data: bytes) -> None:
             ) from None
 
 
+def _read_gcp(gcp: UploadFile, limit: int) -> bytes:
+    data = gcp.file.read(limit + 1)
+    if len(data) > limit:
+        raise HTTPException(status_code=413, detail=f"gcp: over the limit of {limit} bytes")
+    _check_gcp(data)
+    return data
+
+
+def _check_set(photos: list[UploadFile]) -> None:
+    """An empty set, one over the limit or with repeated names is refused whole (400)."""
+    if not photos:
+        raise HTTPException(status_code=400, detail="no photos in the upload")
+    if len(photos) > _MAX_PHOTOS:
+        raise HTTPException(status_code=400, detail=f"at most {_MAX_PHOTOS} photos per set")
+    raw_names = [p.filename or "" for p in photos]
+    dupes = sorted({n for n in raw_names if n and raw_names.count(n) > 1})
+    if dupes:
+        raise HTTPException(status_code=400, detail=f"duplicate photo names: {dupes[:5]}")
+
+
+def _checked_photos(
+    photos: list[UploadFile], settings
+) -> tuple[list[tuple[str, UploadFile]], list[PhotoRefused], list[str]]:
+    """(name, photo) of each photo the set may keep, those refused with their reason and
+    status, and warnings. A set with no usable photo is refused whole (its first photo's
+    4xx), before anything is stored."""
+    raw_names = [p.filename or "" for p in photos]
+    good: list[tuple[str, UploadFile]] = []
+    refused: list[PhotoRefused] = []
+    notes: list[str] = []
+    for raw, up in zip(raw_names, photos, strict=True):
+        try:
+            name = _photo_name(raw)
+            notes += _check_photo(name, up, settings.max_photo_bytes, settings.max_image_pixels)
+            good.append((name, up))
+        except _Refused as r:
+            # The name as sent, cut and printable: it is shown, never used as a path.
+            shown = raw[:_MAX_NAME].encode("unicode_escape").decode("ascii")
+            refused.append(PhotoRefused(name=shown, status=r.status, reason=r.reason))
+    if not good:
+        shown = "; ".join(f"{r.name}: {r.reason}" for r in refused[:10])
+        more = f"; and {len(refused) - 10} more" if len(refused) > 10 else ""
+        raise HTTPException(
+            status_code=refused[0].status,
+            detail=f"no usable photo in the upload, nothing was stored: {shown}{more}",
+        )
+    return good, refused, notes
+
+
+def _reader(up: UploadFile):
+    def read() -> bytes:
+        up.file.seek(0)
+        return up.file.read()
+
+    return read
+
+
 @router.post(
     "/maps/{map_id}/photosets",
     status_code=202,
@@ -145,53 +202,14 @@ def upload_photoset(
     the size and pixel limits, decodable to the end). A photo that fails is refused,
     with its reason and status in `refused`, and the rest of the set is taken; when no
     photo is left the answer is that 4xx, and nothing is stored."""
-    if not photos:
-        raise HTTPException(status_code=400, detail="no photos in the upload")
-    if len(photos) > _MAX_PHOTOS:
-        raise HTTPException(status_code=400, detail=f"at most {_MAX_PHOTOS} photos per set")
-    raw_names = [p.filename or "" for p in photos]
-    dupes = sorted({n for n in raw_names if n and raw_names.count(n) > 1})
-    if dupes:
-        raise HTTPException(status_code=400, detail=f"duplicate photo names: {dupes[:5]}")
+    _check_set(photos)
     if mode == "grow" and mapstore.current(store, map_id) is None:
         raise HTTPException(
             status_code=409,
             detail=f"map {map_id!r} has no published version to grow: upload with mode=build",
         )
-    gcp_bytes = gcp.file.read(settings.max_body_bytes + 1) if gcp is not None else None
-    if gcp_bytes is not None:
-        if len(gcp_bytes) > settings.max_body_bytes:
-            raise HTTPException(
-                status_code=413, detail=f"gcp: over the limit of {settings.max_body_bytes} bytes"
-            )
-        _check_gcp(gcp_bytes)
-
-    good: list[tuple[str, UploadFile]] = []
-    refused: list[PhotoRefused] = []
-    notes: list[str] = []
-    for raw, up in zip(raw_names, photos, strict=True):
-        try:
-            name = _photo_name(raw)
-            notes += _check_photo(name, up, settings.max_photo_bytes, settings.max_image_pixels)
-            good.append((name, up))
-        except _Refused as r:
-            # The name as sent, cut and printable: it is shown, never used as a path.
-            shown = raw[:_MAX_NAME].encode("unicode_escape").decode("ascii")
-            refused.append(PhotoRefused(name=shown, status=r.status, reason=r.reason))
-    if not good:
-        shown = "; ".join(f"{r.name}: {r.reason}" for r in refused[:10])
-        more = f"; and {len(refused) - 10} more" if len(refused) > 10 else ""
-        raise HTTPException(
-            status_code=refused[0].status,
-            detail=f"no usable photo in the upload, nothing was stored: {shown}{more}",
-        )
-
-    def reader(up: UploadFile):
-        def read() -> bytes:
-            up.file.seek(0)
-            return up.file.read()
-
-        return read
+    gcp_bytes = _read_gcp(gcp, settings.max_body_bytes) if gcp is not None else None
+    good, refused, notes = _checked_photos(photos, settings)
 
     # Every photo is in the store before the 202: a worker that starts later, or again
     # after a crash, finds the whole set. If the store or the queue fails part-way, the
@@ -199,7 +217,7 @@ def upload_photoset(
     msg = None
     try:
         msg = mapstore.accept_photoset(
-            store, map_id, mode, [mapstore.Photo(name, reader(up)) for name, up in good],
+            store, map_id, mode, [mapstore.Photo(name, _reader(up)) for name, up in good],
             gcp=gcp_bytes, refused=[r.model_dump() for r in refused],
         )  # fmt: skip
         queue.submit(mode, map_id, msg, job_id=msg.job_id)
