@@ -34,7 +34,7 @@ from workers import handlers
 log = logging.getLogger(__name__)
 
 TRANSIENT = (StorageError, redis.ConnectionError, redis.TimeoutError, QueueUnavailable)
-MAX_RETRIES = 3
+MAX_RETRIES = 3  # transient failures of one job; counted in the task's `failures` argument
 
 
 BUSY_RETRY_S = 3
@@ -69,13 +69,13 @@ def _run(
         if not waited:
             ctx.log(f"waiting: {exc}")
         again = {"args": [message], "kwargs": {"failures": failures, "waited": True}}
-        raise task.retry(**again, countdown=BUSY_RETRY_S, max_retries=None) from exc
+        raise task.retry(**again, countdown=BUSY_RETRY_S) from exc
     except TRANSIENT as exc:
         if failures < MAX_RETRIES:
             countdown = 2 ** (failures + 1)
             ctx.log(f"attempt {failures + 1} hit {exc!r}; retrying in {countdown} s")
             again = {"args": [message], "kwargs": {"failures": failures + 1, "waited": waited}}
-            raise task.retry(exc=exc, **again, countdown=countdown, max_retries=None) from exc
+            raise task.retry(exc=exc, **again, countdown=countdown) from exc
         records.fail(job_id, f"gave up after {MAX_RETRIES + 1} attempts: {exc}")
     except Exception as exc:
         log.exception("job %s failed", job_id)
@@ -83,15 +83,15 @@ def _run(
 
 
 def register(app: Celery) -> None:
-    @app.task(name=TASK_BUILD, bind=True, acks_late=True, max_retries=MAX_RETRIES)
+    @app.task(name=TASK_BUILD, bind=True, acks_late=True, max_retries=None)
     def build_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
         _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
 
-    @app.task(name=TASK_GROW, bind=True, acks_late=True, max_retries=MAX_RETRIES)
+    @app.task(name=TASK_GROW, bind=True, acks_late=True, max_retries=None)
     def grow_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
         _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
 
-    @app.task(name=TASK_NAVIGATION, bind=True, acks_late=True, max_retries=MAX_RETRIES)
+    @app.task(name=TASK_NAVIGATION, bind=True, acks_late=True, max_retries=None)
     def build_navigation(
         self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False
     ):
