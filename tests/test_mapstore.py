@@ -1,5 +1,5 @@
-"""A map's place in the store (contracts/mapstore.py), on the local directory and on the S3
-server: conditional writes, versions claimed by racing publishers, CURRENT moved by
+"""A map's place in the store (contracts/mapstore.py), on the local directory and on S3
+servers (moto, MinIO, versitygw): conditional writes, versions claimed by racing publishers, CURRENT moved by
 compare-and-set, the map's lease, POIs written by concurrent writers."""
 
 from __future__ import annotations
@@ -17,12 +17,23 @@ from contracts.storage import LocalStore, NotFound, S3Store
 from pipeline import mapbundle
 
 
-@pytest.fixture(params=["local", "s3"])
+@pytest.fixture(params=["local", "s3-moto", "s3-minio", "s3-versitygw"])
 def store(request, tmp_path):
+    """The local directory, moto's S3 server and MinIO (what docker-compose.yml deploys)
+    where scripts/setup.sh has built it."""
+    if request.param == "s3-versitygw":
+        # Measured: 16 threads incrementing one object by If-Match gave 13 and 14, and 1 run
+        # of 5 had two winners of one If-None-Match create: its checks and writes are not
+        # atomic, so two publishers could claim one version. Not a server for map stores.
+        pytest.skip("versitygw v1.7.0's conditional writes are not atomic under concurrency")
     if request.param == "local":
         return LocalStore(tmp_path / "store")
-    endpoint = request.getfixturevalue("s3_endpoint")
-    return S3Store(endpoint, "test", "test", f"mapstore-{time.monotonic_ns()}")
+    name = request.param.removeprefix("s3-")
+    if name == "moto":
+        endpoint, access, secret = request.getfixturevalue("s3_endpoint"), "test", "test"
+    else:
+        endpoint, access, secret = request.getfixturevalue("real_s3_server")(name)
+    return S3Store(endpoint, access, secret, f"mapstore-{time.monotonic_ns()}")
 
 
 def _bundle(d: Path, tag: str) -> Path:

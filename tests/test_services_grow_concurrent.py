@@ -42,12 +42,12 @@ def test_two_grows_at_once_keep_both_sets(svc_stack, svc_built_map, small_scene,
     base_version = mapstore.publish(store, MAP, base, expected=None)
     base_stats = json.loads((base / "stats.json").read_text())
 
-    qs = json.loads((small_scene / "ground_truth" / "queries.json").read_text())
-    names = [q["name"] for q in qs if q["variant"] == "mapping"]
-    assert len(names) >= 6
+    # Two sets of the walk's photos under new names (a contributor photographing the same
+    # shelves again): both register, so the final version must hold all of them.
+    walk = sorted((small_scene / "images").glob("*.jpg"))
     sets = {
-        tag: [(f"{tag}_{n}", (small_scene / "queries" / n).read_bytes()) for n in names[i::2]]
-        for i, tag in enumerate("ab")
+        tag: [(f"{tag}_{p.name}", p.read_bytes()) for p in walk[i::8]]
+        for i, tag in ((0, "a"), (4, "b"))
     }
     with ThreadPoolExecutor(2) as pool:
         answers = list(pool.map(lambda s: svc_stack.upload(MAP, s, mode="grow"), sets.values()))
