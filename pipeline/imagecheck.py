@@ -5,6 +5,9 @@ at reduced scale, which reads every byte of a JPEG and so finds a truncated or c
 one. A broken EXIF block is not a reason to refuse a photo: its pixels are fine, and the
 pipeline ignores what it cannot read there (the check says so in `warnings`).
 
+HEIC/HEIF (phones' default format) is accepted when pillow-heif is installed (it is a
+dependency), and refused with a message saying what to send instead when it is not.
+
 Used by the services (uploads, /localize) and by the workers (photos from the store).
 """
 
@@ -18,6 +21,8 @@ from typing import Literal
 
 from PIL import Image, UnidentifiedImageError
 
+from pipeline import exif
+
 JPEG_MAGIC = b"\xff\xd8\xff"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 MIN_SIDE = 16
@@ -25,8 +30,7 @@ MIN_SIDE = 16
 # Why a photo is refused; services map each to an HTTP status.
 Problem = Literal["empty", "not_image", "wrong_type", "too_many_pixels", "too_small", "corrupt"]
 
-_EXIF_IFD = 0x8769
-_FOCAL_35MM = 0xA405
+Format = Literal["JPEG", "PNG", "HEIF"]
 
 
 class PhotoRejected(ValueError):
@@ -38,26 +42,28 @@ class PhotoRejected(ValueError):
 
 @dataclass
 class PhotoInfo:
-    format: Literal["JPEG", "PNG"]
+    format: Format
     width: int
     height: int
     warnings: list[str] = field(default_factory=list)
 
 
-def sniff(data: bytes) -> Literal["JPEG", "PNG"] | None:
+def sniff(data: bytes) -> Format | None:
     """The format the bytes say they are, from their first bytes only."""
     if data.startswith(JPEG_MAGIC):
         return "JPEG"
     if data.startswith(PNG_MAGIC):
         return "PNG"
+    if exif.is_heif(data):
+        return "HEIF"
     return None
 
 
 def _exif_warnings(im: Image.Image) -> list[str]:
     try:
-        exif = im.getexif()
-        sub = exif.get_ifd(_EXIF_IFD) if exif else {}
-        f35 = sub.get(_FOCAL_35MM) if sub else None
+        ex = im.getexif()
+        sub = ex.get_ifd(exif.EXIF_IFD) if ex else {}
+        f35 = sub.get(exif.FOCAL_35MM) if sub else None
     except Exception as exc:  # Pillow raises many types on a damaged EXIF block
         return [f"EXIF unreadable, ignored ({type(exc).__name__})"]
     if f35 is not None:
@@ -65,8 +71,9 @@ def _exif_warnings(im: Image.Image) -> list[str]:
             v = float(f35)
         except (TypeError, ValueError, ZeroDivisionError):
             v = math.nan
-        if not (math.isfinite(v) and 4.0 <= v <= 1000.0):
-            return [f"EXIF 35 mm focal length {f35!r} is not plausible"]
+        # What pipeline.exif ignores as no prior (mapping and localisation alike).
+        if not exif.plausible_35mm(v if math.isfinite(v) else None):
+            return [f"EXIF 35 mm focal length {f35!r} is not plausible, ignored"]
     return []
 
 
@@ -74,7 +81,7 @@ def inspect_photo(
     data: bytes,
     *,
     max_pixels: int,
-    expect: Literal["JPEG", "PNG"] | None = None,
+    expect: Format | None = None,
     decode: bool = True,
 ) -> PhotoInfo:
     """Check a photo's bytes; raises PhotoRejected with the reason, else returns its
@@ -84,7 +91,9 @@ def inspect_photo(
         raise PhotoRejected("empty", "empty file (0 bytes)")
     kind = sniff(data)
     if kind is None:
-        raise PhotoRejected("not_image", "not a JPEG or PNG photo (by its content)")
+        raise PhotoRejected("not_image", "not a JPEG or PNG photo (by its content), nor HEIC")
+    if kind == "HEIF" and not exif.register_heif():
+        raise PhotoRejected("not_image", exif.HEIF_UNAVAILABLE)
     if expect is not None and kind != expect:
         raise PhotoRejected("wrong_type", f"the name says {expect} but the content is {kind}")
     with warnings.catch_warnings():

@@ -8,13 +8,14 @@ descriptors in COLMAP's uint8 quantisation, so they compare directly with the ma
 from __future__ import annotations
 
 import io
-import math
 import threading
 from dataclasses import dataclass
 
 import numpy as np
 import pycolmap
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import Image, UnidentifiedImageError
+
+from pipeline import exif
 
 # Long side the query is resized to before SIFT. 1280 px keeps enough fine texture for
 # centimetre poses and runs SIFT (first octave 0) in ~0.15 s on one core.
@@ -27,12 +28,6 @@ MIN_FOCAL_RATIO = 0.35
 MAX_FOCAL_RATIO = 2.25
 MAX_PIXELS = 60_000_000
 
-_EXIF_IFD = 0x8769
-_FOCAL_LENGTH = 0x920A
-_FOCAL_35MM = 0xA405
-_MAKE = 0x010F
-_MODEL = 0x0110
-
 
 class BadImage(ValueError):
     """The bytes are not a photo we can read."""
@@ -41,7 +36,7 @@ class BadImage(ValueError):
 @dataclass(frozen=True)
 class FocalPrior:
     focal_px: float | None  # in pixels of the original photo; None when EXIF has none
-    source: str  # "exif_35mm" | "none"
+    source: str  # "exif_35mm" | "exif_focal_plane" | "none" (pipeline.exif.focal_px)
     make: str | None = None
     model: str | None = None
     focal_mm: float | None = None
@@ -63,51 +58,37 @@ def focal_plausible(focal_px: float, width: int, height: int) -> bool:
     return MIN_FOCAL_RATIO <= r <= MAX_FOCAL_RATIO
 
 
-def _ratio(v) -> float | None:
-    try:
-        f = float(v)
-    except (TypeError, ValueError, ZeroDivisionError):
-        return None
-    return f if math.isfinite(f) and f > 0 else None
-
-
 def focal_prior_from_exif(img: Image.Image, width: int, height: int) -> FocalPrior:
-    """Focal length in pixels from EXIF FocalLengthIn35mmFilm (36 mm film width across the
-    long side, as COLMAP and phone makers use it)."""
-    try:
-        exif = img.getexif()
-    except Exception:  # a corrupt EXIF block is no reason to reject the photo
-        return FocalPrior(None, "none")
-    sub = exif.get_ifd(_EXIF_IFD) if exif else {}
-    make = exif.get(_MAKE) if exif else None
-    model = exif.get(_MODEL) if exif else None
-    f35 = _ratio(sub.get(_FOCAL_35MM)) if sub else None
-    fmm = _ratio(sub.get(_FOCAL_LENGTH)) if sub else None
-    make = str(make).strip("\x00 ") if make else None
-    model = str(model).strip("\x00 ") if model else None
-    if f35:
-        fpx = f35 / 36.0 * max(width, height)
-        if focal_plausible(fpx, width, height):
-            return FocalPrior(fpx, "exif_35mm", make, model, fmm)
-    return FocalPrior(None, "none", make, model, fmm)
+    """Focal length in pixels of the `width` x `height` upright photo from its EXIF, read
+    as mapping reads it (pipeline.exif.focal_px: FocalLengthIn35mmFilm over the 43.27 mm
+    diagonal, as EXIF/CIPA define it and COLMAP reads it), and only if it is a plausible
+    phone camera (`focal_plausible`)."""
+    info = exif.read_exif(img)
+    make, model = info.make or None, info.model or None
+    f = exif.focal_px(info, width, height)
+    if f is not None and focal_plausible(f.px, width, height):
+        return FocalPrior(f.px, f.source, make, model, info.focal_length_mm)
+    return FocalPrior(None, "none", make, model, info.focal_length_mm)
 
 
 def decode(image_bytes: bytes) -> tuple[np.ndarray, FocalPrior]:
-    """Bytes -> (grey uint8 image as taken, EXIF focal prior). Raises BadImage."""
+    """Bytes -> (grey uint8 image upright, EXIF focal prior). Raises BadImage."""
     if not image_bytes:
         raise BadImage("empty image")
+    if exif.is_heif(image_bytes) and not exif.register_heif():
+        raise BadImage(exif.HEIF_UNAVAILABLE)
     try:
         img = Image.open(io.BytesIO(image_bytes))
         if img.width * img.height > MAX_PIXELS:
             raise BadImage(f"image too large: {img.width}x{img.height}")
         prior_src = img
         # Phones store portrait shots as landscape pixels plus an orientation tag.
-        img = ImageOps.exif_transpose(img)
+        img = exif.upright(img)
         grey = np.asarray(img.convert("L"))
     except BadImage:
         raise
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as exc:
-        raise BadImage(f"not a readable JPEG or PNG: {exc}") from exc
+        raise BadImage(f"not a readable JPEG, PNG or HEIC: {exc}") from exc
     h, w = grey.shape
     if min(w, h) < 64:
         raise BadImage(f"image too small: {w}x{h}")

@@ -7,17 +7,18 @@ trivial rig and frame, as COLMAP 4 expects.
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from pipeline import exif
 from pipeline.mapping.features import ExifCamera, ImageFeatures
 
-# Diagonal of a 35 mm film frame: the "35 mm equivalent" focal length is defined by it.
-FILM_DIAGONAL_MM = math.hypot(36.0, 24.0)
 # COLMAP's guess when a photo says nothing about its lens (ImageReaderOptions default).
 DEFAULT_FOCAL_FACTOR = 1.2
+# The 35 mm equivalent's definition and the plausible range live in pipeline/exif.py.
+FILM_DIAGONAL_MM = exif.FILM_DIAGONAL_MM
+PLAUSIBLE_FOCAL_35MM = exif.PLAUSIBLE_FOCAL_35MM
 
 
 @dataclass(frozen=True)
@@ -29,18 +30,19 @@ class CameraSpec:
     params: tuple[float, ...]
 
 
-# 35 mm equivalent focal lengths a phone or compact camera can have (mm): from an ultra-wide
-# lens to a long zoom. EXIF outside it (0, 65535, garbage) is no prior.
-PLAUSIBLE_FOCAL_35MM = (8.0, 400.0)
-
-
 def focal_prior(cam: ExifCamera) -> tuple[float, bool]:
-    """Focal length in pixels and whether it is a real prior (EXIF) or a guess. An EXIF
+    """Focal length in pixels and whether it is a real prior (EXIF) or a guess: the one
+    EXIF reading of pipeline/exif.py, on the photo as the mapper sees it (upright). An EXIF
     value outside PLAUSIBLE_FOCAL_35MM is ignored: as a prior it would hold the camera's
     focal length near an impossible value."""
-    f35 = cam.focal_length_35mm
-    if f35 and PLAUSIBLE_FOCAL_35MM[0] <= f35 <= PLAUSIBLE_FOCAL_35MM[1]:
-        return f35 * math.hypot(cam.width, cam.height) / FILM_DIAGONAL_MM, True
+    info = exif.ExifInfo(
+        focal_length_mm=cam.focal_length_mm,
+        focal_length_35mm=cam.focal_length_35mm,
+        focal_plane_px_per_mm=getattr(cam, "focal_plane_px_per_mm", None),
+    )
+    f = exif.focal_px(info, cam.width, cam.height)
+    if f is not None:
+        return f.px, True
     return DEFAULT_FOCAL_FACTOR * max(cam.width, cam.height), False
 
 

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 from PIL import Image, TiffImagePlugin
 
+from pipeline import exif as pipeline_exif
 from pipeline.geometry import Pose, look_pose
 from pipeline.scene import layout as lay
 from pipeline.scene.render import Camera, Lighting, Renderer
@@ -77,9 +78,17 @@ def exif_bytes(cam: Camera) -> bytes:
     sub = exif.get_ifd(0x8769)
     f_mm = cam.f * SENSOR_WIDTH_MM / cam.width
     sub[0x920A] = TiffImagePlugin.IFDRational(round(f_mm * 1000), 1000)  # FocalLength
-    # 35 mm equivalent: f_px / long side x 36 mm (how COLMAP reads it back).
-    sub[0xA405] = round(cam.f / max(cam.width, cam.height) * 36.0)
+    sub[0xA405] = focal_35mm(cam)
     return exif.tobytes()
+
+
+def focal_35mm(cam: Camera) -> int:
+    """The FocalLengthIn35mmFilm tag of the camera (whole mm): its focal length over the
+    diagonal, as EXIF defines it and pipeline.exif (and COLMAP) read it back. 628 px on
+    800x600 writes 27 mm, read back as 624 px. Renders before this rule wrote 28 mm
+    (36 mm across the long side), read as 647 px: the same pixels, and mapping refines the
+    focal length either way."""
+    return round(pipeline_exif.focal_35mm_from_px(cam.f, cam.width, cam.height))
 
 
 def save_jpeg(path: Path, rgb: np.ndarray, cam: Camera, quality: int = 92) -> None:
@@ -410,7 +419,7 @@ def generate(
             "height": CAMERA.height,
             "params": CAMERA.params,
             "focal_length_mm": round(CAMERA.f * SENSOR_WIDTH_MM / CAMERA.width, 3),
-            "focal_length_35mm": round(CAMERA.f / max(CAMERA.width, CAMERA.height) * 36.0),
+            "focal_length_35mm": focal_35mm(CAMERA),
             "make": MAKE,
             "model_name": MODEL,
         },
