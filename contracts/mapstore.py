@@ -8,6 +8,7 @@
     maps/{map}/photosets/{photoset}/...   a set's manifest.json (its job message), gcp.csv
     maps/{map}/jobs/{job}.json            a published job's result (redelivery answers it)
     maps/{map}/pois.json                  the operators' POIs (outlive versions)
+    maps/{map}/uploads/{upload}/...       a resumable upload session (staged photos, commit)
 
 Publishing: a version number is claimed with a create-only write (no two publishers share
 one), every object of the version is written, its manifest after them, and CURRENT moves
@@ -24,6 +25,7 @@ of a deployment must agree on the time within a few seconds.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import re
@@ -494,3 +496,239 @@ class MapLock:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+# --- resumable uploads (services/api/uploads.py) ---------------------------------------
+#
+#   maps/{map}/uploads/{upload}/session.json           the session: created, by whom
+#   maps/{map}/uploads/{upload}/photos/{name}          a photo, checked and stored
+#   maps/{map}/uploads/{upload}/sent/{name}.json       what the client sent of it (sha256)
+#   maps/{map}/uploads/{upload}/parts/{name}/{a}-{b}   bytes [a, b) of a photo sent in parts
+#   maps/{map}/uploads/{upload}/refused/{h}.json       a photo refused, with its reason
+#   maps/{map}/uploads/{upload}/commit.json            the commit: claimed, then committed
+#
+# A session's photos are staged apart from the map's photo sets (`photo_keys` and
+# `photo_index` never see them) until the commit turns them into one accepted photo set
+# with `accept_upload`, the same step as an upload in one request (`accept_photoset`).
+
+_UPLOAD_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+
+
+class UploadKeys:
+    """Every key of one upload session of one map."""
+
+    def __init__(self, map_id: str, upload_id: str):
+        if not _UPLOAD_ID_RE.match(upload_id):
+            raise ValueError(f"invalid upload id {upload_id!r}")
+        self.map_id, self.upload_id = check_map_id(map_id), upload_id
+        self.prefix = f"{Keys(map_id).prefix}uploads/{upload_id}/"
+
+    session = property(lambda self: self.prefix + "session.json")
+    commit = property(lambda self: self.prefix + "commit.json")
+    photos = property(lambda self: self.prefix + "photos/")
+    refusals = property(lambda self: self.prefix + "refused/")
+
+    def photo(self, name: str) -> str:
+        return f"{self.photos}{name}"
+
+    def parts(self, name: str) -> str:
+        return f"{self.prefix}parts/{name}/"
+
+    def part(self, name: str, start: int, stop: int) -> str:
+        return f"{self.parts(name)}{start:012d}-{stop:012d}"
+
+    def sent(self, name: str) -> str:
+        return f"{self.prefix}sent/{name}.json"
+
+    def refusal(self, name: str) -> str:
+        h = hashlib.sha256(name.encode("utf-8", "surrogatepass")).hexdigest()[:24]
+        return f"{self.refusals}{h}.json"
+
+
+def valid_upload_id(upload_id: str) -> bool:
+    return bool(_UPLOAD_ID_RE.match(upload_id))
+
+
+def create_upload(store: ObjectStore, map_id: str, info: dict[str, Any] | None = None) -> str:
+    """A new upload session of a map (create-only: an id is never handed out twice)."""
+    while True:
+        upload_id = uuid.uuid4().hex
+        body = {"upload_id": upload_id, "map_id": map_id, "created_at": time.time(), **(info or {})}
+        if store.put_if(UploadKeys(map_id, upload_id).session, json.dumps(body).encode(), None):
+            return upload_id
+
+
+def upload_session(store: ObjectStore, map_id: str, upload_id: str) -> dict[str, Any] | None:
+    """The session's record, or None when the map has no such session."""
+    if not valid_upload_id(upload_id):
+        return None
+    try:
+        return json.loads(store.get_bytes(UploadKeys(map_id, upload_id).session))
+    except NotFound:
+        return None
+
+
+def staged_photos(store: ObjectStore, map_id: str, upload_id: str) -> list[str]:
+    """The names of the photos the session has stored, sorted (= capture order)."""
+    prefix = UploadKeys(map_id, upload_id).photos
+    return [k[len(prefix) :] for k in store.list(prefix) if "/" not in k[len(prefix) :]]
+
+
+def staged_photo(
+    store: ObjectStore, map_id: str, upload_id: str, name: str
+) -> dict[str, Any] | None:
+    """What was sent of a stored photo of the session (sha256, bytes), None if none is."""
+    k = UploadKeys(map_id, upload_id)
+    if not store.exists(k.photo(name)):
+        return None
+    try:
+        return json.loads(store.get_bytes(k.sent(name)))
+    except (NotFound, ValueError):
+        return {}
+
+
+def stage_photo(
+    store: ObjectStore,
+    map_id: str,
+    upload_id: str,
+    name: str,
+    data: bytes,
+    sent: dict[str, Any] | None = None,
+) -> None:
+    """Store one checked photo of a session (it is acknowledged only after this returns),
+    after `sent` (what the client sent: sha256, bytes; the stored photo may be a scaled
+    copy), which tells the same photo sent again from another; what was staged of it in
+    parts and a refusal of that name go."""
+    k = UploadKeys(map_id, upload_id)
+    store.put_bytes(k.sent(name), json.dumps(sent or {}).encode())
+    store.put_bytes(k.photo(name), data)
+    with contextlib.suppress(StorageError):
+        store.delete(k.refusal(name))
+    drop_parts(store, map_id, upload_id, name)
+
+
+def staged_parts(
+    store: ObjectStore, map_id: str, upload_id: str, name: str
+) -> list[tuple[int, int]]:
+    """The [start, stop) byte ranges of a photo the session holds in parts, by start."""
+    prefix = UploadKeys(map_id, upload_id).parts(name)
+    out = []
+    for key in store.list(prefix):
+        a, _, b = key[len(prefix) :].partition("-")
+        if a.isdigit() and b.isdigit():
+            out.append((int(a), int(b)))
+    return sorted(out)
+
+
+def parts_received(parts: list[tuple[int, int]]) -> int:
+    """How many bytes from the start the parts cover without a gap."""
+    got = 0
+    for a, b in parts:
+        if a > got:
+            break
+        got = max(got, b)
+    return got
+
+
+def stage_part(
+    store: ObjectStore, map_id: str, upload_id: str, name: str, start: int, data: bytes
+) -> None:
+    store.put_bytes(UploadKeys(map_id, upload_id).part(name, start, start + len(data)), data)
+
+
+def read_parts(store: ObjectStore, map_id: str, upload_id: str, name: str, total: int) -> bytes:
+    """The bytes [0, total) of a photo from its parts (NotFound if they do not cover it)."""
+    k = UploadKeys(map_id, upload_id)
+    out = bytearray()
+    for a, b in staged_parts(store, map_id, upload_id, name):
+        if b <= len(out):
+            continue
+        if a > len(out):
+            break
+        out += store.get_bytes(k.part(name, a, b))[len(out) - a :]
+    if len(out) < total:
+        raise NotFound(f"upload {upload_id}: {name} has {len(out)} of {total} bytes")
+    return bytes(out[:total])
+
+
+def drop_parts(store: ObjectStore, map_id: str, upload_id: str, name: str) -> None:
+    forget(store, list(store.list(UploadKeys(map_id, upload_id).parts(name))))
+
+
+def partial_photos(store: ObjectStore, map_id: str, upload_id: str) -> dict[str, int]:
+    """Photos the session holds only parts of: name -> bytes received from the start."""
+    prefix = UploadKeys(map_id, upload_id).prefix + "parts/"
+    names = sorted({k[len(prefix) :].split("/")[0] for k in store.list(prefix)})
+    return {n: parts_received(staged_parts(store, map_id, upload_id, n)) for n in names}
+
+
+def record_refusal(
+    store: ObjectStore, map_id: str, upload_id: str, name: str, refusal: dict[str, Any]
+) -> None:
+    """A photo of the session that was refused (shown name, status, reason): the job
+    reports it as a photo set's refused photos are."""
+    k = UploadKeys(map_id, upload_id)
+    store.put_bytes(k.refusal(name), json.dumps(refusal).encode())
+
+
+def refusals(store: ObjectStore, map_id: str, upload_id: str) -> list[dict[str, Any]]:
+    out = []
+    for key in store.list(UploadKeys(map_id, upload_id).refusals):
+        with contextlib.suppress(NotFound, ValueError):
+            out.append(json.loads(store.get_bytes(key)))
+    return sorted(out, key=lambda r: str(r.get("name")))
+
+
+def upload_commit(
+    store: ObjectStore, map_id: str, upload_id: str
+) -> tuple[dict[str, Any], str] | None:
+    """The session's commit record and its tag, or None before anyone committed it."""
+    try:
+        raw, tag = store.get_tagged(UploadKeys(map_id, upload_id).commit)
+    except NotFound:
+        return None
+    return json.loads(raw), tag
+
+
+def put_upload_commit(
+    store: ObjectStore, map_id: str, upload_id: str, record: dict[str, Any], tag: str | None
+) -> bool:
+    """Write the commit record by compare-and-set (`tag=None`: only if there is none):
+    of two commits racing, one claims the session."""
+    body = json.dumps(record).encode()
+    return store.put_if(UploadKeys(map_id, upload_id).commit, body, tag)
+
+
+def drop_upload_commit(store: ObjectStore, map_id: str, upload_id: str) -> None:
+    """Release a claim whose commit failed (best effort), so that it can be tried again."""
+    forget(store, [UploadKeys(map_id, upload_id).commit])
+
+
+def accept_upload(
+    store: ObjectStore,
+    map_id: str,
+    upload_id: str,
+    mode: str,
+    names: list[str],
+    *,
+    gcp: bytes | None = None,
+    refused: list[dict[str, Any]] | None = None,
+    job_id: str | None = None,
+) -> BuildJobMessage:
+    """The session's staged photos `names` (in this order) as one accepted photo set:
+    `accept_photoset`, the one acceptance step, reading each from the session."""
+    k = UploadKeys(map_id, upload_id)
+
+    def reader(name: str) -> Callable[[], bytes]:
+        return lambda: store.get_bytes(k.photo(name))
+
+    photos = [Photo(n, reader(n)) for n in names]
+    return accept_photoset(store, map_id, mode, photos, gcp=gcp, refused=refused, job_id=job_id)
+
+
+def forget_upload_staging(store: ObjectStore, map_id: str, upload_id: str) -> None:
+    """The staged photos and parts of a committed session (they are the photo set's
+    now); the session, its refusals and its commit record stay (best effort)."""
+    k = UploadKeys(map_id, upload_id)
+    forget(store, [*store.list(k.photos), *store.list(k.prefix + "parts/")])
+    forget(store, list(store.list(k.prefix + "sent/")))

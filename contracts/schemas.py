@@ -246,3 +246,93 @@ class PoiList(BaseModel):
 
 class ErrorPublic(BaseModel):
     detail: str
+
+
+# --- resumable uploads (services/api/uploads.py) ---------------------------------------
+
+
+class UploadCreated(BaseModel):
+    """201 answer of POST /v1/maps/{map}/uploads: a session to PUT photos into."""
+
+    upload_id: str
+    map_id: str
+    upload_url: str
+    # A PUT carries at most this many bytes: a larger photo goes in parts (Content-Range).
+    part_bytes: int
+    max_photo_bytes: int
+
+
+class UploadPhotoPublic(BaseModel):
+    """Answer of PUT .../uploads/{id}/photos/{name}: `stored` once the whole photo is
+    checked and in the store (201, or 200 when it already was); a part of a photo is
+    202 with the bytes received so far."""
+
+    name: str
+    stored: bool
+    received: int
+    total: int | None = None
+    already: bool = False
+    warnings: list[str] = []
+
+
+class UploadPartial(BaseModel):
+    name: str
+    received: int  # bytes from the start: the next part starts here
+
+
+class UploadPublic(BaseModel):
+    """GET .../uploads/{id}: what the session has stored, so that a client resumes with
+    the rest."""
+
+    upload_id: str
+    map_id: str
+    state: Literal["open", "committing", "committed"]
+    created_at: float
+    photos: list[str]
+    partial: list[UploadPartial] = []
+    refused: list[PhotoRefused] = []
+    part_bytes: int
+    max_photo_bytes: int
+    job_id: str | None = None
+    job_url: str | None = None
+
+
+class UploadCommitCreate(BaseModel):
+    """POST .../uploads/{id}/commit: queue the job of the stored photos."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    mode: Literal["build", "grow"] = "build"
+    gcp: str | None = Field(None, description="control points, CSV image,x,y,z")
+
+
+class UploadCommitted(PhotosetAccepted):
+    """202 answer of the commit (the same again when it is repeated)."""
+
+    upload_id: str
+
+
+class FeedbackPhoto(BaseModel):
+    name: str
+    reason: str
+
+
+class UploadFeedback(BaseModel):
+    """GET .../uploads/{id}/feedback: what the session's photos did to the map."""
+
+    upload_id: str
+    map_id: str
+    job_id: str
+    state: JobState
+    error: str | None = None
+    version: str | None = None
+    photos_sent: int
+    photos_joined: int
+    joined: list[str] = []
+    not_joined: list[FeedbackPhoto] = []
+    # The map seen from above (plan coordinates): extent, cameras (name, x, z,
+    # heading_deg, mine), the coverage grid and the floor plan's outlines.
+    coverage: dict[str, Any] | None = None
+    # Areas with few views (x, z, area_m2, directions, marker) and what to photograph next.
+    thin: list[dict[str, Any]] = []
+    next: list[str] = []

@@ -17,6 +17,7 @@ from fastapi.responses import HTMLResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from services.api.app import router as api_router
+from services.api.uploads import router as uploads_router
 from services.common import get_records, get_store
 from services.dashboard.app import router as dashboard_router
 from services.localize.app import LOCALIZERS
@@ -68,6 +69,7 @@ def create_app() -> FastAPI:
     app.include_router(localize_router)
     app.include_router(route_router)
     app.include_router(api_router)
+    app.include_router(uploads_router)
     app.include_router(dashboard_router)
 
     @app.get("/", include_in_schema=False)

@@ -451,6 +451,9 @@ for _name, _media in _EXPORTS.items():
 def create_app() -> FastAPI:
     app = FastAPI(title="indoornav api", version="1", lifespan=checked_lifespan())
     app.include_router(router)
+    from services.api.uploads import router as uploads_router  # resumable uploads
+
+    app.include_router(uploads_router)
     from services.health import add_healthz
 
     add_healthz(app)  # 200 only when the store and Redis answer (compose healthchecks)
