@@ -35,8 +35,10 @@ from pipeline.mapping.features import (
     ExtractionResult,
     FeatureOptions,
     ImageFeatures,
+    Photo,
     extract_features,
     list_photos,
+    photo_label,
 )
 from pipeline.mapping.georef import GCP, GeorefOptions, georeference, read_gcp_csv
 from pipeline.mapping.mapper import MapperOptions, registered_names, run_mapper
@@ -105,18 +107,22 @@ class BuildReport:
         }
 
 
+PhotoArg = str | os.PathLike | Photo
+
+
 def resolve_photos(
-    photos: str | os.PathLike | Sequence[str | os.PathLike],
-) -> list[tuple[str, str]]:
-    """(name, path) in capture order. A directory: its files in name order. A list: in the
-    given order, named by file name (names must be unique: they are the map's keys)."""
+    photos: str | os.PathLike | Sequence[PhotoArg],
+) -> list[tuple[str, Photo]]:
+    """(name, photo) in capture order. A directory: its files in name order. A list: in the
+    given order, paths named by file name, other photos (features.Photo) by their `name`;
+    names must be unique (they are the map's keys) and plain file names."""
     if isinstance(photos, str | os.PathLike):
         p = Path(photos)
         if not p.is_dir():
             raise BuildError(f"photo directory not found: {p}")
-        items = list_photos(p)
+        items: list[tuple[str, Photo]] = list(list_photos(p))  # Path is a Photo
     else:
-        items = [(Path(x).name, os.fspath(x)) for x in photos]
+        items = [_named(x) for x in photos]
     names = [n for n, _ in items]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
@@ -126,16 +132,34 @@ def resolve_photos(
     return items
 
 
-def stage_images(features: Sequence[ImageFeatures], image_dir: Path) -> None:
-    """Links under the map's names, so COLMAP (colours) reads every photo from one dir."""
+def _named(photo: PhotoArg) -> tuple[str, Photo]:
+    if isinstance(photo, str | os.PathLike):
+        photo = Path(photo)
+    name = photo.name
+    # the name is a file name in the staging directory (stage_images)
+    if not name or name in (".", "..") or "/" in name:
+        raise BuildError(f"not a photo's file name: {name!r} ({photo_label(photo)})")
+    return name, photo
+
+
+def stage_images(photos: Sequence[tuple[str, Photo]], image_dir: Path) -> None:
+    """Every photo under its map name in one directory of this machine, where COLMAP reads
+    them (colours) on the node running the mapper: a path is linked, any other photo
+    (from an object store) written there from its bytes."""
     image_dir.mkdir(parents=True, exist_ok=True)
-    for f in features:
-        link = image_dir / f.name
-        if not link.exists():
+    for name, photo in photos:
+        dest = image_dir / name
+        if dest.exists():
+            continue
+        if isinstance(photo, os.PathLike):
             try:
-                link.symlink_to(Path(f.path).resolve())
+                dest.symlink_to(Path(photo).resolve())
+                continue
             except OSError:
-                shutil.copyfile(f.path, link)
+                pass
+        tmp = dest.with_name(f".{name}.part")
+        tmp.write_bytes(photo.read_bytes())
+        os.replace(tmp, dest)
 
 
 @dataclass
@@ -269,15 +293,16 @@ def _drop_covered(models: list) -> list:
 
 
 def build_map(
-    photos: str | os.PathLike | Sequence[str | os.PathLike],
+    photos: str | os.PathLike | Sequence[PhotoArg],
     out_dir: str | os.PathLike,
     gcp: str | os.PathLike | None = None,
     options: BuildOptions | None = None,
     progress: ProgressFn | None = None,
 ) -> BuildSummary:
     """Build a map bundle in `out_dir` (must not exist or be empty) from photos in capture
-    order, optionally geo-referenced with a GCP CSV. Raises BuildError (and GCPError, a
-    ValueError) on unusable input; unreadable photos are reported, not fatal."""
+    order (a directory, or a list of paths or features.Photo objects: the Ray tasks read
+    each where they run), optionally geo-referenced with a GCP CSV. Raises BuildError (and
+    GCPError, a ValueError) on unusable input; unreadable photos are reported, not fatal."""
     options = options or BuildOptions()
     items = resolve_photos(photos)
     gcps: list[GCP] | None = read_gcp_csv(gcp) if gcp else None  # bad CSV fails early
@@ -288,7 +313,7 @@ def build_map(
         parallel.track_nodes() as tasks_by_node,
     ):
         ext = _extract(items, options, timer)
-        images, groups = _add_photos(ws, ext.features, options.camera)
+        images, groups = _add_photos(ws, ext.features, items, options.camera)
         retrieval, images.similarity = _learn_retrieval(images, timer)
         matched = _match(ws, images, options, timer)
         models = _map(ws, images, matched, options, timer)
@@ -327,7 +352,9 @@ def build_map(
         return write_bundle(contents, ws)
 
 
-def _extract(items: list[tuple[str, str]], options: BuildOptions, timer: Timer) -> ExtractionResult:
+def _extract(
+    items: list[tuple[str, Photo]], options: BuildOptions, timer: Timer
+) -> ExtractionResult:
     with timer.stage("features"):
         ext = extract_features(
             items, options.features, progress=timer.counter("features", len(items))
@@ -341,14 +368,26 @@ def _extract(items: list[tuple[str, str]], options: BuildOptions, timer: Timer) 
 
 
 def _add_photos(
-    ws: Workspace, features: list[ImageFeatures], camera: dbm.CameraSpec | None
+    ws: Workspace,
+    features: list[ImageFeatures],
+    items: list[tuple[str, Photo]],
+    camera: dbm.CameraSpec | None,
 ) -> tuple[ImageSet, dict[tuple, int]]:
-    """Staged for COLMAP, and in the bundle's database (one camera per EXIF group)."""
-    stage_images(features, ws.image_dir)
+    """Staged for COLMAP (the photos with features), and in the bundle's database (one
+    camera per EXIF group)."""
+    stage_images(featured_photos(items, features), ws.image_dir)
     db = ws.open_database()
     image_ids, groups = dbm.add_images(db, features, camera)
     cameras = dbm.cameras_by_image(db, image_ids)
     return ImageSet([f.name for f in features], features, image_ids, cameras), groups
+
+
+def featured_photos(
+    items: list[tuple[str, Photo]], features: list[ImageFeatures]
+) -> list[tuple[str, Photo]]:
+    """The photos that have features (those worth staging for the mapper)."""
+    have = {f.name for f in features}
+    return [(n, p) for n, p in items if n in have]
 
 
 def _learn_retrieval(images: ImageSet, timer: Timer) -> tuple[RetrievalIndex, np.ndarray]:

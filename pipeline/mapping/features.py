@@ -1,6 +1,9 @@
 """SIFT features through pycolmap, extracted as Ray tasks over chunks of photos.
 
-A photo is decoded once, converted to grey, shrunk so its long side is at most
+A photo is a path or any picklable object with a `name` and `read_bytes() -> bytes`
+(`Photo`; `pathlib.Path` is one): a task reads the bytes where it runs, so photos in an
+object store (contracts.photos.StorePhoto) need no filesystem shared between the nodes.
+It is decoded once, converted to grey, shrunk so its long side is at most
 `max_long_side`, and described by at most `max_num_features` SIFT features. Keypoints are
 scaled back to the original pixel grid, so the database, the model and every consumer
 (localisation) see coordinates of the photo as uploaded. A photo that cannot be decoded is
@@ -9,13 +12,32 @@ returned as a `PhotoFailure` with the reason: it is reported and skipped, never 
 
 from __future__ import annotations
 
+import io
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from pipeline import parallel
+
+
+class Photo(Protocol):
+    """A photo wherever it is: `pathlib.Path`, or e.g. contracts.photos.StorePhoto. It
+    must pickle (it is sent to Ray tasks); `str(photo)` names where it is read from."""
+
+    @property
+    def name(self) -> str: ...
+
+    def read_bytes(self) -> bytes: ...
+
+
+def photo_label(photo: Photo) -> str:
+    """Where a photo is read from, for ImageFeatures.path and messages: a path, or the
+    object's own `str` (a StorePhoto's key)."""
+    return os.fspath(photo) if isinstance(photo, os.PathLike) else str(photo)
 
 
 @dataclass(frozen=True)
@@ -50,7 +72,7 @@ class ExifCamera:
 @dataclass
 class ImageFeatures:
     name: str
-    path: str
+    path: str  # where the photo was read from (photo_label): a path or a store key
     camera: ExifCamera
     keypoints: np.ndarray  # (N, 4) float32: x, y, scale, orientation in original pixels
     descriptors: np.ndarray  # (N, 128) uint8, RootSIFT scaled like COLMAP's
@@ -94,11 +116,12 @@ def _exif(img) -> tuple[str, str, float | None, float | None]:
     return make, model, num(sub.get(0x920A)), num(sub.get(0xA405))
 
 
-def load_gray(path: str, max_long_side: int) -> tuple[np.ndarray, ExifCamera]:
-    """Decode a photo; raises OSError/ValueError with the decoder's reason if it cannot."""
+def load_gray(data: bytes, max_long_side: int) -> tuple[np.ndarray, ExifCamera]:
+    """Decode a photo's bytes; raises OSError/ValueError with the decoder's reason if it
+    cannot."""
     from PIL import Image
 
-    with Image.open(path) as img:
+    with Image.open(io.BytesIO(data)) as img:
         img.load()  # decode now: a truncated file fails here, not later in a C++ reader
         make, model, f_mm, f35 = _exif(img)
         w, h = img.size
@@ -124,20 +147,30 @@ def _extractor(options: FeatureOptions):
     return pycolmap.FeatureExtractor.create(o, pycolmap.Device.cpu)
 
 
+def _read(name: str, photo: Photo) -> bytes | PhotoFailure:
+    try:
+        return photo.read_bytes()
+    except FileNotFoundError as exc:
+        return PhotoFailure(name, f"unreadable: {exc.strerror or exc}")
+    except Exception as exc:  # the store's errors: no such key, refused, unreachable
+        return PhotoFailure(name, f"unreadable: {type(exc).__name__}: {exc}")
+
+
 def extract_chunk(
-    items: list[tuple[str, str]], options: FeatureOptions
+    items: list[tuple[str, Photo]], options: FeatureOptions
 ) -> list[ImageFeatures | PhotoFailure]:
-    """Ray task body: features of (name, path) photos."""
+    """Ray task body: features of (name, photo) photos, each read where the task runs."""
     import pycolmap
 
     extractor = _extractor(options)
     out: list[ImageFeatures | PhotoFailure] = []
-    for name, path in items:
-        try:
-            gray, cam = load_gray(path, options.max_long_side)
-        except FileNotFoundError as exc:
-            out.append(PhotoFailure(name, f"unreadable: {exc.strerror or exc}"))
+    for name, photo in items:
+        data = _read(name, photo)
+        if isinstance(data, PhotoFailure):
+            out.append(data)
             continue
+        try:
+            gray, cam = load_gray(data, options.max_long_side)
         except Exception as exc:  # PIL raises many types for a damaged file
             out.append(PhotoFailure(name, f"corrupt: {type(exc).__name__}: {exc}"))
             continue
@@ -160,17 +193,18 @@ def extract_chunk(
         kp[:, 1] *= sy
         if kp.shape[1] >= 3:
             kp[:, 2] *= 0.5 * (sx + sy)
-        out.append(ImageFeatures(name, path, cam, kp, desc, (w_s, h_s)))
+        out.append(ImageFeatures(name, photo_label(photo), cam, kp, desc, (w_s, h_s)))
     return out
 
 
 def extract_features(
-    photos: Sequence[tuple[str, str]],
+    photos: Sequence[tuple[str, Photo]],
     options: FeatureOptions,
     progress: Callable[[int], None] | None = None,
 ) -> ExtractionResult:
-    """Features of every (name, path) photo, in the given order, as Ray tasks."""
-    items = list(photos)
+    """Features of every (name, photo), in the given order, as Ray tasks. A photo given
+    as a `str` is a path."""
+    items = [(n, Path(p) if isinstance(p, str) else p) for n, p in photos]
     n_chunks = parallel.num_chunks_for(len(items), min_chunk=4)
     chunks = parallel.chunked(items, n_chunks)
     results = parallel.map_chunks(
@@ -182,7 +216,7 @@ def extract_features(
     return res
 
 
-def list_photos(photo_dir: str | os.PathLike) -> list[tuple[str, str]]:
+def list_photos(photo_dir: str | os.PathLike) -> list[tuple[str, Path]]:
     """(name, path) of the photos in a directory, capture order = file-name order.
     Hidden files and non-files are skipped; every other file is tried (a photo with an
     odd extension is still a photo, and a non-photo is reported as corrupt)."""
@@ -190,4 +224,4 @@ def list_photos(photo_dir: str | os.PathLike) -> list[tuple[str, str]]:
     names = sorted(
         n for n in os.listdir(d) if not n.startswith(".") and os.path.isfile(os.path.join(d, n))
     )
-    return [(n, os.path.join(d, n)) for n in names]
+    return [(n, Path(d, n)) for n in names]

@@ -42,7 +42,9 @@ from pipeline.mapping.build import (
     BuildError,
     BuildOptions,
     ImageSet,
+    PhotoArg,
     continue_model,
+    featured_photos,
     match_and_store,
     merge_fragments,
     resolve_photos,
@@ -53,6 +55,7 @@ from pipeline.mapping.features import (
     ExifCamera,
     ExtractionResult,
     ImageFeatures,
+    Photo,
     PhotoFailure,
     extract_features,
 )
@@ -126,14 +129,14 @@ def _groups_from_cameras(cams: list[dict]) -> dict[tuple, int]:
 
 def grow_map(
     bundle_dir: str | os.PathLike,
-    photos: str | os.PathLike | Sequence[str | os.PathLike],
+    photos: str | os.PathLike | Sequence[PhotoArg],
     out_dir: str | os.PathLike,
     gcp: str | os.PathLike | None = None,
     options: GrowOptions | None = None,
     progress: ProgressFn | None = None,
 ) -> BuildSummary:
-    """Write a new bundle in `out_dir`: the map of `bundle_dir` plus the new photos.
-    `bundle_dir` is only read."""
+    """Write a new bundle in `out_dir`: the map of `bundle_dir` plus the new photos (as
+    build_map takes them). `bundle_dir` is only read."""
     options = options or GrowOptions()
     bo = options.build
     bundle = mapbundle.load(bundle_dir)
@@ -156,7 +159,7 @@ def grow_map(
             sims = _retrieve(bundle, new, timer)
             joint = _joint_photos(ws.db, reg_old, new, new_ids, sims, options)
             verified, linked = _match_with_map(ws, joint, options, timer)
-            models = _continue_map(ws, old_rec, new, bo, timer)
+            models = _continue_map(ws, old_rec, featured_photos(items, new), bo, timer)
             models, merge = _merge_new(models, ws, joint, sims, bo, timer)
             verified += merge.verified_added if merge else 0
             warnings: list[str] = []
@@ -184,7 +187,7 @@ def grow_map(
             return summary
 
 
-def _refuse_known_names(bundle: mapbundle.MapBundle, items: list[tuple[str, str]]) -> None:
+def _refuse_known_names(bundle: mapbundle.MapBundle, items: list[tuple[str, Photo]]) -> None:
     clash = sorted({p["name"] for p in bundle.photos} & {n for n, _ in items})
     if clash:
         raise GrowError(
@@ -194,7 +197,7 @@ def _refuse_known_names(bundle: mapbundle.MapBundle, items: list[tuple[str, str]
 
 
 def _extract_new(
-    items: list[tuple[str, str]], options: BuildOptions, timer: Timer
+    items: list[tuple[str, Photo]], options: BuildOptions, timer: Timer
 ) -> ExtractionResult:
     with timer.stage("features"):
         ext = extract_features(
@@ -314,13 +317,14 @@ def _match_with_map(
 
 
 def _continue_map(
-    ws: Workspace, old_rec, new: list[ImageFeatures], options: BuildOptions, timer: Timer
+    ws: Workspace, old_rec, new: list[tuple[str, Photo]], options: BuildOptions, timer: Timer
 ) -> list:
-    """The map's model continued with the new photos; some of them registered."""
+    """The map's model continued with the new photos (those with features); some of them
+    registered."""
     with timer.stage("mapping"):
         stage_images(new, ws.image_dir)
         models = continue_model(old_rec, ws, ws.work, options.mapper)
-    if not models or not (registered_names(models[0]) & {f.name for f in new}):
+    if not models or not (registered_names(models[0]) & {n for n, _ in new}):
         raise GrowError(
             f"none of the {len(new)} new photos could be registered in the map "
             "(they match it only weakly); the map is unchanged"
