@@ -5,6 +5,10 @@ code runs on an existing cluster. Every parallel step in the pipeline goes throu
 `map_chunks`: big read-only inputs are `ray.put` once and shared by every task, the work is
 cut into coarse chunks (one task per chunk, each worth scheduling), and results come back
 with a single `ray.get` at the end; progress is followed with `ray.wait`, which only waits.
+Tasks are spread over the nodes (Ray's SPREAD strategy), not packed where their inputs
+are: a task's inputs are small (photos it reads itself from where they are, e.g. the
+object store) or shared by every task (each node pulls one copy), and a build should use
+every node it was given.
 
 On a cluster every node needs this package and pycolmap installed (the same image as the
 driver); a local Ray imports the editable install directly.
@@ -161,7 +165,9 @@ def map_chunks(
     ray = _ray()
     init()
     refs = {k: ray.put(v) for k, v in (shared or {}).items()}
-    remote = ray.remote(num_cpus=1, max_retries=2)(_run_timed)
+    # SPREAD: round robin over the nodes with a free CPU. Ray's default would first fill
+    # the node holding the shared inputs (the driver's), which can leave others idle.
+    remote = ray.remote(num_cpus=1, max_retries=2, scheduling_strategy="SPREAD")(_run_timed)
     # refs passed as top-level arguments are resolved by Ray before the task runs
     futures = [remote.remote(fn, chunk, **refs) for chunk in chunks]
     if progress is not None:
