@@ -8,7 +8,8 @@ from the version it grew; if CURRENT moved anyway (its lease ran out while it st
 it grows again onto the new version instead of dropping the other job's photos.
 
 Every step is idempotent so that a retried or redelivered job is safe:
-- the job's scratch directory is keyed by job id; a photo already downloaded is kept;
+- the job's scratch directory is keyed by job id; the photo set's check is kept there (the
+  photos stay in the store: the Ray tasks read them from it, on any node);
 - a step that finished leaves a marker (`<step>.done`) and is skipped on the next attempt;
 - a published job leaves `maps/{map}/jobs/{job_id}.json` in the store, and a redelivered
   message of such a job answers with the recorded result instead of publishing again.
@@ -30,10 +31,11 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from contracts import mapstore
+from contracts.photos import StoreConfig, StorePhoto
 from contracts.queue import JobRecords
 from contracts.schemas import BuildJobMessage, NavigationJobMessage
 from contracts.settings import Settings
-from contracts.storage import ObjectStore, open_store
+from contracts.storage import LocalStore, ObjectStore, open_store
 
 
 class JobFailed(Exception):
@@ -138,34 +140,54 @@ def fetch_photos(
     lo: float,
     hi: float,
     max_pixels: int = 60_000_000,
-) -> tuple[list[Path], list[dict[str, str]]]:
-    """Download the photo set (keeping what an earlier attempt got) and check each photo.
+    config: StoreConfig | None = None,
+) -> tuple[list[StorePhoto], list[dict[str, str]]]:
+    """Check the photo set in the store; the good photos as StorePhoto objects, which the
+    pipeline's Ray tasks read from the store themselves, on whichever node they run.
 
-    A corrupt photo is reported in the log and skipped, never fatal.
+    Each photo is read and checked (check_photo), and kept nowhere: no directory is shared
+    with the Ray nodes, and the mapper stages its own copies. The outcome is kept in the
+    job's own scratch (`dest`/checked.json), so a retried job does not read the set again.
+    A corrupt photo is reported in the log and skipped, never fatal. `config`: how the Ray
+    tasks open `store` (a local store's is its directory).
     """
-    dest.mkdir(parents=True, exist_ok=True)
-    good: list[Path] = []
+    if config is None:
+        if not isinstance(store, LocalStore):
+            raise TypeError("fetch_photos needs the StoreConfig of a store that is not local")
+        config = StoreConfig.for_local(store)
+    record = dest / "checked.json"
+    checked = json.loads(record.read_text()) if record.exists() else None
+    if checked is None or checked["keys"] != keys:
+        checked = _check_photos(store, keys, ctx, lo, hi, max_pixels)
+        dest.mkdir(parents=True, exist_ok=True)
+        tmp = record.with_name(record.name + ".part")
+        tmp.write_text(json.dumps(checked))
+        tmp.replace(record)
+    else:
+        for s in checked["skipped"]:
+            ctx.log(f"skipped {s['name']}: {s['reason']}")
+    good = [StorePhoto.of(key, config) for key in checked["good"]]
+    skipped = checked["skipped"]
+    ctx.stage("download", hi, f"{len(good)} photos ready, {len(skipped)} skipped")
+    return good, skipped
+
+
+def _check_photos(
+    store: ObjectStore, keys: list[str], ctx: JobContext, lo: float, hi: float, max_pixels: int
+) -> dict[str, Any]:
+    good: list[str] = []
     skipped: list[dict[str, str]] = []
     report = ctx.span("download", lo, hi)
     for i, key in enumerate(keys):
         name = PurePosixPath(key).name
-        path = dest / name
-        # A photo an earlier attempt downloaded is reused (written whole via rename).
-        data = path.read_bytes() if path.exists() else store.get_bytes(key)
-        problem = check_photo(data, max_pixels)
+        problem = check_photo(store.get_bytes(key), max_pixels)
         if problem:
             skipped.append({"name": name, "reason": problem})
             ctx.log(f"skipped {name}: {problem}")
-            path.unlink(missing_ok=True)
         else:
-            if not path.exists():
-                tmp = path.with_name(path.name + ".part")
-                tmp.write_bytes(data)
-                tmp.replace(path)
-            good.append(path)
+            good.append(key)
         report((i + 1) / len(keys))
-    ctx.stage("download", hi, f"{len(good)} photos ready, {len(skipped)} skipped")
-    return good, skipped
+    return {"keys": keys, "good": good, "skipped": skipped}
 
 
 def _mapping():
@@ -278,8 +300,9 @@ def _run_build_locked(
     mapping = _mapping()
     work = settings.scratch / "jobs" / ctx.job_id
     photos, skipped = fetch_photos(
-        store, msg.photo_keys, work / "photos", ctx, 0.0, 0.08, settings.max_image_pixels
-    )
+        store, msg.photo_keys, work / "photos", ctx, 0.0, 0.08, settings.max_image_pixels,
+        config=StoreConfig.from_settings(settings),
+    )  # fmt: skip
     for r in msg.refused:
         reason = f"refused at upload: {r.get('reason')}"
         skipped.append({"name": str(r.get("name")), "reason": reason})
