@@ -64,10 +64,11 @@ x-ray-node: &ray-node
   init: true
   # Ray's object store lives in /dev/shm; Docker's default of 64 MB would push it to disk.
   shm_size: ${RAY_SHM_SIZE:-2gb}
-  # Ray tasks read a job's photos by path from the worker's scratch space, so every Ray
-  # node mounts the same volume at the same path (on several hosts: a shared filesystem).
+  # Each node's scratch space is its own: an anonymous volume, one per container (also per
+  # replica), shared with no other node. Ray tasks read a job's photos from the object
+  # store by key (contracts/photos.py), so no filesystem is shared between the nodes.
   volumes:
-    - worker-scratch:/scratch
+    - /scratch
 
 services:
   # The object store: versitygw (maintained, Apache-2.0) serving S3 from a directory
@@ -262,4 +263,3 @@ services:
 volumes:
   s3-data:
   redis-data:
-  worker-scratch:

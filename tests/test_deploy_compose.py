@@ -431,16 +431,39 @@ def test_ray_topology_agrees_with_ray_address(services):
     assert (
         int(_opt(rw, "--num-cpus")) >= 1 and int(services["ray-worker"]["deploy"]["replicas"]) >= 1
     )
-    # Tasks read photos by path from the worker's scratch: the same volume on both.
-    scratch = _settings(services["worker"]).work_dir
-    assert f"worker-scratch:{scratch}" in services["worker"]["volumes"]
-    assert f"worker-scratch:{scratch}" in services["ray-worker"]["volumes"]
     for name in ("ray-head", "ray-worker", "worker"):
         assert services[name]["environment"]["RAY_AUTH_MODE"] == "disabled"
     cluster = yaml.safe_load((ROOT / "deploy" / "ray-cluster.yaml").read_text())
     assert cluster["provider"]["type"] and cluster["docker"]["image"].startswith("indoornav-worker")
     assert any(f"--port={port}" in c for c in cluster["head_start_ray_commands"])
     assert any(f":{port}" in c for c in cluster["worker_start_ray_commands"])
+
+
+def _mounts(svc: dict) -> list[tuple[str | None, str]]:
+    """(source, target) of each volume: source None for an anonymous volume."""
+    out = []
+    for v in svc.get("volumes") or []:
+        if isinstance(v, dict):
+            out.append((v.get("source"), v["target"]))
+        else:
+            src, sep, rest = v.partition(":")
+            out.append((src, rest.split(":")[0]) if sep else (None, src))
+    return out
+
+
+def test_each_ray_node_has_its_own_scratch(compose, services):
+    """Ray tasks read a job's photos from the object store (contracts/photos.py), so no
+    volume is shared between the Ray nodes: each container's scratch (INDOORNAV_WORK_DIR)
+    is an anonymous volume of its own. A named volume or a host directory would be one
+    directory for every replica of a service, and for every service mounting it."""
+    nodes = PROJECT_IMAGES["deploy/worker.Dockerfile"]
+    for name in nodes:
+        scratch = str(_settings(services[name]).work_dir)
+        mounts = _mounts(services[name])
+        assert (None, scratch) in mounts, f"{name}: no scratch volume of its own at {scratch}"
+        shared = [src for src, _ in mounts if src is not None]
+        assert not shared, f"{name} mounts {shared}: shared by its replicas and other nodes"
+    assert "worker-scratch" not in (compose.get("volumes") or {})
 
 
 def _serves_get(app, path: str) -> bool:
