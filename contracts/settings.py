@@ -71,6 +71,11 @@ class Settings(BaseSettings):
     # Width x height a photo may declare, checked from its header before any decoding
     # (a 20000x20000 PNG is a few hundred KB and would decode to 1.2 GB).
     max_image_pixels: int = 60_000_000
+    # An uploaded photo whose long side is over this is stored scaled to it, once, upright
+    # and with its EXIF kept true (pipeline.exif.shrink_photo): mapping describes photos
+    # at 1024 px and instruction photos are shown at 1024 px, so a 12-48 MP original only
+    # costs storage and decoding. 0 stores photos as uploaded.
+    max_photo_long_side: int = 2048
     # Per-client (address) token bucket on /localize: this many a minute, bursts of
     # `localize_burst`; 0 turns it off.
     localize_rate_per_min: float = 60.0

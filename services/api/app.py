@@ -33,7 +33,9 @@ from contracts.schemas import (
     PoiList,
     PoiPublic,
 )
+from contracts.settings import get_settings
 from contracts.storage import StorageError
+from pipeline.exif import shrink_photo
 from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services import maps as mapdata
 from services.common import (
@@ -54,10 +56,11 @@ router = APIRouter(prefix="/v1")
 
 _MAX_PHOTOS = 5000
 _MAX_NAME = 200
-_PHOTO_SUFFIXES = {".jpg": "JPEG", ".jpeg": "JPEG", ".png": "PNG"}
+_PHOTO_SUFFIXES = {".jpg": "JPEG", ".jpeg": "JPEG", ".png": "PNG", ".heic": "HEIF",
+                   ".heif": "HEIF"}  # fmt: skip
 # Part types a phone or a browser may declare for a photo; anything else is refused.
-_PHOTO_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png",
-                "application/octet-stream"}  # fmt: skip
+_PHOTO_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png", "image/heic",
+                "image/heif", "application/octet-stream"}  # fmt: skip
 # HTTP status of each reason pipeline.imagecheck gives for refusing a photo.
 _STATUS = {"empty": 400, "not_image": 415, "wrong_type": 415, "too_many_pixels": 413,
            "too_small": 400, "corrupt": 400}  # fmt: skip
@@ -82,15 +85,24 @@ def _photo_name(raw: str) -> str:
         raise _Refused(400, f"a file name has at most {_MAX_NAME} printable characters")
     suffix = "." + raw.rsplit(".", 1)[-1].lower() if "." in raw else ""
     if suffix not in _PHOTO_SUFFIXES:
-        raise _Refused(415, "only JPEG and PNG photos are accepted (.jpg, .jpeg, .png)")
+        raise _Refused(
+            415, "only JPEG and PNG photos, and HEIC, are accepted "
+            "(.jpg, .jpeg, .png, .heic, .heif)"
+        )  # fmt: skip
     return raw
 
 
-def _check_photo(name: str, up: UploadFile, max_bytes: int, max_pixels: int) -> list[str]:
-    """The photo's warnings; raises _Refused with the reason it cannot be used."""
+def _check_photo(
+    name: str, up: UploadFile, max_bytes: int, max_pixels: int, max_long_side: int | None = None
+) -> list[str]:
+    """The photo's warnings; raises _Refused with the reason it cannot be used. A photo
+    over the long-side limit (INDOORNAV_MAX_PHOTO_LONG_SIDE unless given), or HEIC, is
+    replaced in `up` by its scaled JPEG/PNG (`_scale_photo`)."""
     declared = (up.content_type or "").split(";")[0].strip().lower()
     if declared not in _PHOTO_TYPES:
-        raise _Refused(415, f"sent as {declared!r}: photos go as image/jpeg or image/png")
+        raise _Refused(
+            415, f"sent as {declared!r}: photos go as image/jpeg, image/png or image/heic"
+        )
     up.file.seek(0)
     data = up.file.read(max_bytes + 1)
     if len(data) > max_bytes:
@@ -100,7 +112,36 @@ def _check_photo(name: str, up: UploadFile, max_bytes: int, max_pixels: int) -> 
         info = inspect_photo(data, max_pixels=max_pixels, expect=expect)  # type: ignore[arg-type]
     except PhotoRejected as exc:
         raise _Refused(_STATUS[exc.problem], exc.message) from None
-    return [f"{name}: {w}" for w in info.warnings]
+    if max_long_side is None:
+        max_long_side = get_settings().max_photo_long_side
+    notes = _scale_photo(up, data, info, max_long_side)
+    return [f"{name}: {w}" for w in info.warnings + notes]
+
+
+def _scale_photo(up: UploadFile, data: bytes, info, max_long_side: int) -> list[str]:
+    """Store a large original once at `max_long_side` (0: as uploaded), and HEIC as JPEG:
+    decoded upright, scaled, encoded again, its EXIF kept true to the new pixels
+    (Orientation 1, focal plane resolution scaled; the 35 mm equivalent does not change).
+    The photo keeps its name (a GCP file refers to it); `up` then holds the new bytes,
+    which is what the store gets. A photo within the limit is stored byte for byte, with
+    its Orientation tag, which mapping honours."""
+    try:
+        scaled = shrink_photo(data, max_long_side)
+    except Exception as exc:  # it passed inspect_photo: a decoder's hiccup, refused alike
+        raise _Refused(400, f"cannot be scaled ({type(exc).__name__}: {exc})") from None
+    if scaled is None:
+        return []
+    out, fmt = scaled
+    up.file.seek(0)
+    up.file.truncate()
+    up.file.write(out)
+    up.file.seek(0)
+    up.size = len(out)
+    w, h = info.width, info.height
+    note = "converted from HEIC to JPEG" if info.format == "HEIF" else f"stored as {fmt}"
+    if max(w, h) > max_long_side > 0:
+        note += f", {w}x{h} scaled to a long side of {max_long_side} px"
+    return [note]
 
 
 def _check_gcp(data: bytes) -> None:
