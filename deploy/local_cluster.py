@@ -12,6 +12,13 @@ INDOORNAV_S3_* settings), as compose gives them to the same processes.
 prints where everything listens and runs until Ctrl-C / SIGTERM, then stops what it started.
 tests/test_deploy_cluster.py drives the same class.
 
+Every process has directories of its own under the work directory, as each container has
+its own volume in compose: `<work>/nodes/<process>/scratch` (INDOORNAV_WORK_DIR),
+`.../tmp` (TMPDIR) and, with the S3 store, `.../home` (INDOORNAV_HOME). Nothing on disk is shared
+between the Ray nodes or with the Celery workers: the Ray tasks read a job's photos from the
+object store (contracts/photos.py). With the local store (no S3 endpoint) INDOORNAV_HOME
+is the store and stays one directory for all, as it is for `indoornav serve`.
+
 Every process is started in its own session, and stopped by its own pid (and its process
 group, which holds only what it spawned): nothing else on the machine is touched. `ray stop`
 is never called, since it stops every Ray on the machine.
@@ -100,6 +107,20 @@ class LocalCluster:
         env.pop("RAY_ADDRESS", None)
         return env
 
+    def own_dirs(self, name: str) -> dict[str, Path]:
+        """The directories of process `name`, shared with no other: its scratch, its
+        temporary files and (with the S3 store, where it holds no objects) its home."""
+        root = self.work / "nodes" / name
+        dirs = {"INDOORNAV_WORK_DIR": root / "scratch", "TMPDIR": root / "tmp"}
+        if self.config.env.get("INDOORNAV_STORE") == "s3":
+            dirs["INDOORNAV_HOME"] = root / "home"
+        for d in dirs.values():
+            d.mkdir(parents=True, exist_ok=True)
+        return dirs
+
+    def _own_env(self, name: str, env: dict[str, str]) -> dict[str, str]:
+        return {**env, **{k: str(v) for k, v in self.own_dirs(name).items()}}
+
     def _spawn(self, name: str, argv: list[str], env: dict[str, str]) -> Proc:
         log = self.work / "logs" / f"{name}.log"
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -167,10 +188,12 @@ class LocalCluster:
         self.ports["ray"] = free_port()
         self.ray_address = f"{self.config.host}:{self.ports['ray']}"
         env = self.base_env()
-        head = self._spawn("ray-head", self._ray_argv(0), env)
+        # A node's tasks (the raylet's worker processes) inherit its directories.
+        head = self._spawn("ray-head", self._ray_argv(0), self._own_env("ray-head", env))
         self._wait_port(self.ports["ray"], head, timeout)
         for i in range(1, self.config.ray_nodes):
-            self._spawn(f"ray-worker-{i}", self._ray_argv(i), env)
+            name = f"ray-worker-{i}"
+            self._spawn(name, self._ray_argv(i), self._own_env(name, env))
         deadline = time.monotonic() + timeout
         while self.ray_alive_nodes() < self.config.ray_nodes:
             for p in self.procs:
@@ -186,7 +209,7 @@ class LocalCluster:
         env = {**self.base_env(), "RAY_ADDRESS": self.ray_address}
         for i in range(1, self.config.celery_workers + 1):
             name = f"worker{i}@{socket.gethostname()}"
-            wenv = {**env, "INDOORNAV_WORK_DIR": str(self.work / f"worker{i}")}
+            wenv = self._own_env(f"worker{i}", env)  # the mapper stages photos in its TMPDIR
             self._spawn(
                 f"worker{i}",
                 [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
@@ -200,7 +223,7 @@ class LocalCluster:
         started = []
         for name, app in self.config.services:
             port = self.ports[name] = free_port()
-            env = {**self.base_env(), "INDOORNAV_WORK_DIR": str(self.work / name)}
+            env = self._own_env(name, self.base_env())
             started.append(self._spawn(
                 name,
                 [sys.executable, "-m", "uvicorn", app, "--host", self.config.host,
@@ -254,6 +277,7 @@ class LocalCluster:
             "celery_workers": self.worker_names,
             "services": {name: self.url(name) for name, _ in self.config.services},
             "logs": {p.name: str(p.log) for p in self.procs},
+            "dirs": {p.name: str(self.work / "nodes" / p.name) for p in self.procs},
         }
 
 

@@ -4,8 +4,16 @@ for `docker compose up`: two Ray nodes on loopback (`ray start --head`, then `ra
 real Redis and the S3 server. An end-to-end build of the small scene and a localisation
 over HTTP run on it, and the recorded data proves the spread:
 
+- no directory is shared: every process has its own scratch, temporary and home
+  directories, and the photos are only in the S3 server (moto keeps them in memory); while
+  the build extracts and matches, no photo file is in any Ray node's directories nor in
+  the Celery workers' scratch (the mapper's own staged copies, in its worker's temporary
+  directory, aside), so the Ray tasks read the photos from the store;
 - the build report (report.json of the published version, read back from the store) lists
-  the feature-extraction and matching tasks per Ray node: both nodes ran both kinds;
+  the feature-extraction and matching tasks per Ray node: both nodes ran both kinds. The
+  first build has the cluster to itself until it has matched (the second job is sent
+  when it is mapping), and pipeline/parallel.py spreads tasks over the nodes, so this
+  holds on every run;
 - each Celery worker's own log names the job it received: a second job, sent while the
   first one keeps its worker busy, was taken by the other worker.
 """
@@ -16,6 +24,7 @@ import importlib.util
 import json
 import re
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -104,6 +113,65 @@ def _wait(cluster, job_id: str, states: tuple[str, ...], timeout: float) -> dict
     raise AssertionError(f"job {job_id} not {states} in {timeout:.0f} s:\n{logs}")
 
 
+# Stages of a build job up to and including matching (workers/handlers.py's names).
+_UP_TO_MATCHING = {"queued", "download", "build", "build:features", "build:retrieval",
+                   "build:matching"}  # fmt: skip
+
+
+def _wait_past_matching(cluster, job_id: str, timeout: float) -> dict:
+    """Until the build has matched (it maps, or later) or succeeded."""
+    api = cluster.url("api")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job = _job(api, job_id)
+        if job["state"] == "failed":
+            raise AssertionError(f"job failed: {job['error']}")
+        if job["state"] == "succeeded" or (
+            job["state"] == "running" and job["stage"] not in _UP_TO_MATCHING
+        ):
+            return job
+        time.sleep(0.5)
+    raise AssertionError(f"job {job_id} did not get past matching in {timeout:.0f} s")
+
+
+class PhotoWatch:
+    """Samples, until stopped, the files in the directories where the Ray tasks could
+    otherwise have found a job's photos: every Ray node's own directories and the Celery
+    workers' scratch (INDOORNAV_WORK_DIR; the mapper stages its copies in its TMPDIR)."""
+
+    def __init__(self, cluster, names: set[str]):
+        self.names = names
+        self.dirs = [cluster.work / "nodes" / p.name for p in cluster.procs
+                     if p.name.startswith("ray-")]  # fmt: skip
+        self.dirs += [cluster.work / "nodes" / f"worker{i}" / "scratch"
+                      for i in range(1, len(cluster.worker_names) + 1)]  # fmt: skip
+        self.found: set[str] = set()
+        self.samples = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            for d in self.dirs:
+                try:
+                    files = list(d.rglob("*"))
+                except OSError:  # a directory went away while it was walked
+                    continue
+                for p in files:
+                    if p.name in self.names or p.name.removesuffix(".part") in self.names:
+                        self.found.add(str(p))
+            self.samples += 1
+            self._stop.wait(0.3)
+
+    def __enter__(self) -> PhotoWatch:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def _taken_by(cluster, job_id: str) -> list[str]:
     """The Celery workers whose log says they received this job's task."""
     pat = re.compile(rf"Task indoornav\.\w+\[{job_id}\] received")
@@ -119,10 +187,21 @@ def test_build_and_localize_spread_over_the_cluster(cluster, small_scene):
     images = sorted((small_scene / "images").glob("*.jpg"))
     gcp = small_scene / "ground_truth" / "gcp.csv"
 
-    # Job 1: the whole small scene. Once a worker runs it (solo pool, one job at a time),
-    # job 2, a small second map, can only be taken by the other worker.
-    mall = _upload(api, "mall", images, gcp)
-    _wait(cluster, mall, ("running", "succeeded"), timeout=180)
+    # Each process's directories are its own (deploy/local_cluster.py).
+    dirs = [Path(d) for d in cluster.describe()["dirs"].values()]
+    assert len({d.resolve() for d in dirs}) == len(dirs) == len(cluster.procs)
+    assert all(not (a != b and a.is_relative_to(b)) for a in dirs for b in dirs)
+    for name in ("ray-head", "ray-worker-1"):
+        assert (cluster.work / "nodes" / name / "scratch").is_dir()
+
+    # Job 1: the whole small scene, alone on the cluster until it has matched. While it
+    # runs (solo pool, one job at a time), job 2, a small second map, can only be taken
+    # by the other worker.
+    with PhotoWatch(cluster, {p.name for p in images}) as watch:
+        mall = _upload(api, "mall", images, gcp)
+        _wait_past_matching(cluster, mall, timeout=900)
+    assert watch.samples >= 3, watch.samples
+    assert not watch.found, f"photos on a node's disk: {sorted(watch.found)[:5]}"
     annex = _upload(api, "annex", images[:10])
     annex_job = _wait(cluster, annex, ("succeeded",), timeout=400)
     mall_job = _wait(cluster, mall, ("succeeded",), timeout=400)
