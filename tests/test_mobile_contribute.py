@@ -14,11 +14,14 @@ progress, and the feedback screen. Screenshots go to tests/artifacts/contribute/
 
 from __future__ import annotations
 
+import io
 import json
 import time
+from pathlib import Path
 
 import badphotos as bp
 import numpy as np
+import pytest
 
 from contracts import mapstore
 from contracts.queue import JobQueue, QueueUnavailable
@@ -353,3 +356,206 @@ def test_feedback_finds_thin_areas_and_places_photos_that_did_not_join():
     assert uploads._advice([], [], None, 0.0, 5) == [
         "The map is well covered around your photos: nothing more is needed here."
     ]
+
+
+# --- the contributor flow in a phone's browser -----------------------------------------
+
+CHROMIUM = "/usr/bin/chromium"
+FLAGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--disable-sync", "--no-first-run",
+]  # fmt: skip
+SHOTS = Path(__file__).parent / "artifacts" / "contribute"
+WEB_DIST = Path(__file__).resolve().parents[1] / "web" / "dist"
+PHONE = {"width": 360, "height": 740}
+CONTRIB_MAP = "contrib"
+
+
+# Every visible control and its accessible name (as tests/test_mobile.py checks them).
+_NAMES_JS = """() => [...document.querySelectorAll('button, input, select, [tabindex="0"]')]
+  .filter(el => !el.closest('[hidden]'))
+  .map(el => ({id: el.id, name: (el.getAttribute('aria-label') || (el.labels && [...el.labels]
+      .map(l => l.textContent).join(' ')) || el.textContent || '').trim()}))"""
+
+
+@pytest.fixture(scope="module")
+def contrib_browser():
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not Path(CHROMIUM).exists():
+        pytest.skip("Debian's chromium is not installed")
+    if not (WEB_DIST / "index.html").exists():
+        pytest.fail("web/dist is not built: run scripts/setup.sh (npm ci && npm run build in web/)")
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def contrib_map(svc_stack, svc_built_map, tmp_path_factory) -> str:
+    """The small scene's map published again as its own map, for a contributor to grow
+    (the session's other tests keep theirs as it was)."""
+    store = svc_stack.store()
+    base = mapstore.fetch(store, svc_built_map["map_id"], None, tmp_path_factory.mktemp("c") / "b")
+    mapstore.publish(store, CONTRIB_MAP, base, expected=None)
+    return CONTRIB_MAP
+
+
+def _darker(data: bytes, k: float = 0.15) -> bytes:
+    from PIL import Image
+
+    im = Image.open(io.BytesIO(data)).convert("RGB").point(lambda v: int(v * k))
+    buf = io.BytesIO()
+    im.save(buf, "JPEG", quality=90)
+    return buf.getvalue()
+
+
+def _files(items: list[tuple[str, bytes]]) -> list[dict]:
+    return [{"name": n, "mimeType": "image/jpeg", "buffer": b} for n, b in items]
+
+
+@pytest.mark.slow
+def test_contributor_captures_uploads_through_a_cut_and_a_reload_and_sees_feedback(
+    contrib_browser, svc_stack, contrib_map, small_scene
+):
+    base, m = svc_stack.base_url, contrib_map
+    token = svc_stack.upload_headers["Authorization"].split()[1]
+    walk = sorted((small_scene / "images").glob("*.jpg"))
+    q = small_scene / "queries"
+    ctx = contrib_browser.new_context(viewport=PHONE, device_scale_factor=2, is_mobile=True,
+                                      has_touch=True)  # fmt: skip
+    page = ctx.new_page()
+    page.set_default_timeout(60_000)
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    shot = lambda name: page.screenshot(path=SHOTS / f"{name}.png", full_page=True)  # noqa: E731
+
+    page.goto(f"{base}/app/?map={m}&contribute#token={token}")
+    page.wait_for_selector("#screen-contribute:not([hidden])")
+    # The map is published: the photos are added to it.
+    page.wait_for_function(
+        "() => /has a map/.test(document.getElementById('c-mode-note').textContent)"
+    )
+    assert page.is_checked("input[name='c-mode'][value='grow']")
+    assert page.is_hidden("#c-token-field")  # the token came with the link
+    shot("01_start")
+    page.click("#c-start")
+    page.wait_for_selector("#screen-capture:not([hidden])")
+    assert "Loop one way" in page.inner_text("#h-capture")
+
+    # Step 1: photos of the loop, fed to the camera input as the phone's camera gives them.
+    loop1 = [(f"IMG_{i:04d}.jpg", walk[i].read_bytes()) for i in range(10, 24)]
+    page.set_input_files("#c-photos", files=_files(loop1))
+    page.wait_for_function(
+        f"() => document.getElementById('c-count').dataset.total === '{len(loop1)}'"
+    )
+    assert page.get_attribute("#c-phases li:nth-child(1)", "data-count") == str(len(loop1))
+    assert page.is_hidden("#c-hints"), page.inner_text("#c-hints")  # a good walk: no hints
+    shot("02_capture_loop")
+    # Then a dark photo, a blurred one, a jump (too far a turn) and a file that is no photo.
+    odd = [
+        ("IMG_0100.jpg", _darker(walk[24].read_bytes())),
+        ("IMG_0101.jpg", (q / "q007_blur.jpg").read_bytes()),
+        ("IMG_0102.jpg", walk[40].read_bytes()),
+        ("IMG_0103.jpg", b"\xff\xd8\xff\xe0 not really a photo"),
+    ]
+    page.set_input_files("#c-photos", files=_files(odd))
+    n1 = len(loop1) + len(odd)
+    page.wait_for_function(f"() => document.getElementById('c-count').dataset.total === '{n1}'")
+    hints = set((page.get_attribute("#c-hints", "data-hints") or "").split())
+    assert {"dark", "blurred", "turn", "unreadable"} <= hints, page.inner_text("#c-hints")
+    text = page.inner_text("#c-hints")
+    assert "Too dark" in text and "Blurred" in text and "Turn more slowly" in text
+    assert "flagged" in page.inner_text("#c-count")
+    shot("03_capture_hints")
+    assert [c for c in page.evaluate(_NAMES_JS) if not c["name"]] == []  # every control named
+
+    # Step 2: back the other way (the same loop walked backwards here), and an outside photo.
+    page.click("#c-next")
+    page.wait_for_function(
+        "() => /Back the other way/.test(document.getElementById('h-capture').textContent)"
+    )
+    loop2 = [
+        (f"IMG_{200 + k:04d}.jpg", walk[i].read_bytes()) for k, i in enumerate(range(45, 29, -1))
+    ]
+    loop2.append(("IMG_0300.jpg", (q / "q015_outside.jpg").read_bytes()))
+    page.set_input_files("#c-photos", files=_files(loop2))
+    total = n1 + len(loop2)
+    page.wait_for_function(f"() => document.getElementById('c-count').dataset.total === '{total}'")
+    assert page.get_attribute("#c-phases li:nth-child(2)", "data-count") == str(len(loop2))
+    shot("04_capture_back")
+
+    # Upload, with the connection cut after a few photos.
+    puts: list[tuple[str, int]] = []
+    page.on("response", lambda r: puts.append((r.url.rsplit("/", 1)[1], r.status))
+            if r.request.method == "PUT" else None)  # fmt: skip
+    passed = {"n": 0}
+
+    def cut(route):
+        if passed["n"] < 6:
+            passed["n"] += 1
+            route.continue_()
+        else:
+            route.abort("internetdisconnected")
+
+    page.route("**/uploads/*/photos/*", cut)
+    page.click("#c-upload")
+    page.wait_for_selector("#u-problem:not([hidden])", timeout=60_000)
+    assert "6 of" in page.inner_text("#u-problem"), page.inner_text("#u-problem")
+    assert page.get_attribute("#u-text", "data-stored") == "6"
+    shot("05_upload_cut")
+
+    # The page is reloaded while the connection is still down: the photos were kept.
+    page.reload()
+    page.wait_for_selector("#screen-upload:not([hidden])")
+    page.wait_for_selector("#u-problem:not([hidden])", timeout=60_000)
+    assert page.get_attribute("#u-text", "data-stored") == "6"
+    assert page.get_attribute("#u-text", "data-total") == str(total)
+    shot("06_upload_reloaded_offline")
+    page.unroute("**/uploads/*/photos/*")
+    page.click("#u-retry")
+
+    # The rest goes up (only the rest), the job is queued and its progress shown.
+    page.wait_for_selector("#u-job:not([hidden])", timeout=120_000)
+    page.wait_for_function("() => document.getElementById('j-text').dataset.state === 'running'",
+                           timeout=300_000)  # fmt: skip
+    page.wait_for_function("() => document.getElementById('j-progress').value > 0.05",
+                           timeout=300_000)  # fmt: skip
+    shot("07_job_progress")
+    stored_answers = [n for n, s in puts if s in (200, 201)]
+    assert len(stored_answers) == len(set(stored_answers)), puts  # none sent twice
+    assert not [n for n, s in puts if s == 200], puts  # never a photo the server had
+
+    # The feedback.
+    page.wait_for_selector("#screen-feedback:not([hidden])", timeout=900_000)
+    page.wait_for_function("() => document.getElementById('f-coverage').dataset.drawn")
+    summary = page.get_attribute("#f-summary", "data-state"), page.inner_text("#f-summary")
+    assert summary[0] == "succeeded", summary
+    joined = int(page.get_attribute("#f-summary", "data-joined"))
+    sent = int(page.get_attribute("#f-summary", "data-sent"))
+    assert sent == total and joined >= len(loop1) + len(loop2) - 4, summary
+    drawn = page.get_attribute("#f-coverage", "data-drawn")
+    assert "cameras" in drawn and "markers" in drawn, drawn
+    assert int(page.get_attribute("#f-coverage", "data-mine")) == joined
+    missing = page.inner_text("#f-missing")
+    assert "refused when uploaded" in missing, missing  # the file that was no photo
+    assert page.locator("#f-next li").count() >= 1
+    assert "Marker 1" in page.inner_text("#f-next")
+    assert [c for c in page.evaluate(_NAMES_JS) if not c["name"]] == []
+    page.locator("#f-coverage").screenshot(path=SHOTS / "08_feedback_coverage.png")
+    shot("08_feedback")
+    assert errors == []
+
+    # Finish: nothing of the photos is left on the phone.
+    page.click("#f-done")
+    page.wait_for_selector("#screen-contribute:not([hidden])")
+    left = page.evaluate(
+        """() => new Promise((ok, fail) => { const r = indexedDB.open('indoornav-contribute');
+             r.onsuccess = () => { const tx = r.result.transaction(['runs', 'photos']);
+               const a = tx.objectStore('runs').count(), b = tx.objectStore('photos').count();
+               tx.oncomplete = () => ok([a.result, b.result]); }; r.onerror = fail; })"""
+    )
+    assert left == [0, 0]
+    shot("09_finished")
+    ctx.close()

@@ -584,7 +584,7 @@ def _advice(thin: list[dict], runs: list[dict], picture: dict | None, unknown_m2
     for a in thin:
         m = f"Marker {a['marker']}"
         if a["kind"] == "not_joined":
-            what = (a["first"] if a["count"] == 1
+            what = (f"photo {a['first']}" if a["count"] == 1
                     else f"{a['count']} photos, {a['first']} to {a['last']},")  # fmt: skip
             out.append(
                 f"{m}: {what} did not join the map. Take that stretch again with smaller "

@@ -7,6 +7,7 @@
 
 import { api, ApiError, type Endpoint, type FloorPlan, type Located, type Poi, type Route, type Vec3 } from "./api";
 import { Minimap } from "./minimap";
+import { contributeRequested, startContribute, wireContributeLink } from "./contribute";
 
 const $ = <T extends HTMLElement = HTMLElement>(id: string): T => {
   const el = document.getElementById(id);
@@ -418,6 +419,8 @@ function onPhoto(id: string, handler: (f: File) => void): void {
 }
 
 async function start(): Promise<void> {
+  if (contributeRequested()) return startContribute(); // photographing for the map: contribute.ts
+  wireContributeLink();
   hereMap = new Minimap($("minimap-here") as HTMLCanvasElement);
   routeMap = new Minimap($("minimap-route") as HTMLCanvasElement);
   setupCarousel();

@@ -33,7 +33,7 @@ const UNKNOWN_HATCH = "#6f7f9b";
 
 /** 8 CSS px tiles of diagonals over UNKNOWN_FILL, drawn at the device's resolution (a
  * tile scaled up by the pattern would blur), repeated as a canvas pattern. */
-function unknownPattern(g: CanvasRenderingContext2D, dpr: number): CanvasPattern | string {
+export function unknownPattern(g: CanvasRenderingContext2D, dpr: number): CanvasPattern | string {
   const n = Math.max(1, Math.round(8 * dpr));
   const t = document.createElement("canvas");
   t.width = t.height = n;
