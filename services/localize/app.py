@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import redis
-from fastapi import APIRouter, Depends, FastAPI, File, HTTPException, Request, UploadFile
+from fastapi import APIRouter, Depends, FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.routing import APIRoute
 from python_multipart.multipart import parse_options_header
 from starlette.formparsers import MultiPartException, MultiPartParser
@@ -76,8 +76,8 @@ class _InMemoryRoute(APIRoute):
 router = APIRouter(prefix="/v1", route_class=_InMemoryRoute)
 
 # Part types a phone or a browser may declare for a photo.
-_IMAGE_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png",
-                "application/octet-stream"}  # fmt: skip
+_IMAGE_TYPES = {"", "image/jpeg", "image/jpg", "image/pjpeg", "image/png", "image/heic",
+                "image/heif", "application/octet-stream"}  # fmt: skip
 _STATUS = {"empty": 400, "not_image": 415, "wrong_type": 415, "too_many_pixels": 413,
            "too_small": 400, "corrupt": 400}  # fmt: skip
 
@@ -153,6 +153,19 @@ def _check_query(image: UploadFile, max_bytes: int, max_pixels: int) -> bytes:
     return data
 
 
+def _with_focal(data: bytes, focal_35mm: float) -> bytes:
+    """The photo with the form's focal length as its EXIF FocalLengthIn35mmFilm, where the
+    localiser reads every photo's (pipeline.exif): a JPEG's pixels are kept byte for byte.
+    The 35 mm equivalent does not change when a photo is scaled, so the web client sends
+    its original's with the copy it shrank (docs/mobile.md)."""
+    from pipeline.exif import with_focal_35mm
+
+    try:
+        return with_focal_35mm(data, focal_35mm)
+    except Exception as exc:  # bytes with a photo's header but no photo
+        raise HTTPException(status_code=400, detail=f"unreadable image: {exc}") from None
+
+
 @router.post(
     "/maps/{map_id}/localize",
     response_model=LocalizePublic,
@@ -165,12 +178,24 @@ def localize(
     versions: VersionsDep,
     stats: LocStatsDep,
     settings: SettingsDep,
-    image: Annotated[UploadFile, File(description="a JPEG or PNG photo")],
+    image: Annotated[UploadFile, File(description="a JPEG, PNG or HEIC photo")],
+    focal_35mm: Annotated[
+        float | None,
+        Form(
+            gt=0,
+            le=65535,
+            description="the 35 mm equivalent focal length (mm, EXIF FocalLengthIn35mmFilm) "
+            "of the camera, for a photo that lost its EXIF when it was resized; "
+            "it replaces what the photo's EXIF says",
+        ),
+    ] = None,
 ) -> dict[str, Any]:
     """Position and heading of the camera that took the photo, or found=false and why."""
     t0 = time.perf_counter()
     try:
         data = _check_query(image, settings.max_query_bytes, settings.max_image_pixels)
+        if focal_35mm is not None:
+            data = _with_focal(data, focal_35mm)
         loc = LOCALIZERS.get(versions, map_id)
         try:
             answer = loc.localize(data)

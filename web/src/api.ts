@@ -1,6 +1,8 @@
 // The JSON API of DESIGN.md, typed as this client uses it, with timeouts and messages a
 // person on a phone can act on.
 
+import { queryPhoto } from "./photo";
+
 export type Vec3 = [number, number, number];
 
 export interface Located {
@@ -137,11 +139,14 @@ export const api = {
   maps: () => request<{ maps: string[] }>("/v1/maps", { timeoutMs: 15_000 }),
   pois: (map: string) => request<{ pois: Poi[] }>(`/v1/maps/${enc(map)}/pois`, { timeoutMs: 15_000 }),
   floorplan: (map: string) => request<FloorPlan>(`/v1/maps/${enc(map)}/floorplan.geojson`, { timeoutMs: 20_000 }),
-  localize(map: string, photo: File, onSlow: () => void): Promise<LocalizeAnswer> {
-    // The photo goes as taken: its EXIF focal length helps the localiser, and a resized
-    // copy would lose it. Phones send a few MB; the deadline allows a slow uplink.
+  async localize(map: string, photo: File, onSlow: () => void): Promise<LocalizeAnswer> {
+    // A copy of at most 1600 px (a few hundred KB, not several MB), with the original's
+    // EXIF focal length as a form field since the copy has no EXIF (photo.ts). The
+    // deadline still allows a slow uplink.
+    const q = await queryPhoto(photo);
     const fd = new FormData();
-    fd.append("image", photo, photo.name || "photo.jpg");
+    fd.append("image", q.blob, q.name);
+    if (q.focal35mm !== null) fd.append("focal_35mm", String(q.focal35mm));
     return request<LocalizeAnswer>(`/v1/maps/${enc(map)}/localize`, {
       method: "POST", body: fd, timeoutMs: 90_000, onSlow,
     });
