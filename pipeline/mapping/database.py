@@ -38,7 +38,7 @@ def focal_prior(cam: ExifCamera) -> tuple[float, bool]:
     info = exif.ExifInfo(
         focal_length_mm=cam.focal_length_mm,
         focal_length_35mm=cam.focal_length_35mm,
-        focal_plane_px_per_mm=getattr(cam, "focal_plane_px_per_mm", None),
+        focal_plane_px_per_mm=cam.focal_plane_px_per_mm,
     )
     f = exif.focal_px(info, cam.width, cam.height)
     if f is not None:

@@ -3,10 +3,11 @@
 A photo is a path or any picklable object with a `name` and `read_bytes() -> bytes`
 (`Photo`; `pathlib.Path` is one): a task reads the bytes where it runs, so photos in an
 object store (contracts.photos.StorePhoto) need no filesystem shared between the nodes.
-It is decoded once, converted to grey, shrunk so its long side is at most
-`max_long_side`, and described by at most `max_num_features` SIFT features. Keypoints are
-scaled back to the original pixel grid, so the database, the model and every consumer
-(localisation) see coordinates of the photo as uploaded. A photo that cannot be decoded is
+It is decoded once, turned upright (EXIF Orientation), converted to grey, shrunk so its
+long side is at most `max_long_side`, and described by at most `max_num_features` SIFT
+features. Keypoints are scaled back to the original pixel grid, so the database, the model
+and every consumer (localisation, instruction photos) see coordinates of the photo as
+uploaded, upright. A photo that cannot be decoded is
 returned as a `PhotoFailure` with the reason: it is reported and skipped, never fatal.
 """
 
@@ -21,7 +22,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline import parallel
+from pipeline import exif, parallel
 
 
 class Photo(Protocol):
@@ -63,6 +64,7 @@ class ExifCamera:
     model: str = ""
     focal_length_mm: float | None = None
     focal_length_35mm: float | None = None
+    focal_plane_px_per_mm: float | None = None  # FocalPlaneXResolution (pipeline.exif)
 
     @property
     def group_key(self) -> tuple:
@@ -97,35 +99,21 @@ class ExtractionResult:
 MIN_FEATURES = 50  # fewer than this cannot register; reported instead of silently kept
 
 
-def _exif(img) -> tuple[str, str, float | None, float | None]:
-    try:
-        exif = img.getexif()
-        sub = exif.get_ifd(0x8769)  # Exif IFD: focal lengths live there
-    except Exception:  # malformed EXIF must not make a good photo fail
-        return "", "", None, None
-
-    def num(v):
-        try:
-            f = float(v)
-            return f if f > 0 else None
-        except (TypeError, ValueError, ZeroDivisionError):
-            return None
-
-    make = str(exif.get(0x010F, "") or "").strip("\x00 ")
-    model = str(exif.get(0x0110, "") or "").strip("\x00 ")
-    return make, model, num(sub.get(0x920A)), num(sub.get(0xA405))
-
-
 def load_gray(data: bytes, max_long_side: int) -> tuple[np.ndarray, ExifCamera]:
-    """Decode a photo's bytes; raises OSError/ValueError with the decoder's reason if it
-    cannot."""
+    """Decode a photo's bytes upright (its EXIF Orientation applied, pipeline.exif, as
+    localisation decodes a query); raises OSError/ValueError with the decoder's reason if
+    it cannot. The camera's size is the upright photo's: a portrait shot stored sideways is
+    a portrait camera, not a landscape one lying on its side."""
     from PIL import Image
 
+    if exif.is_heif(data):
+        exif.register_heif()
     with Image.open(io.BytesIO(data)) as img:
         img.load()  # decode now: a truncated file fails here, not later in a C++ reader
-        make, model, f_mm, f35 = _exif(img)
-        w, h = img.size
-        gray = img.convert("L")
+        info = exif.read_exif(img)  # malformed EXIF must not make a good photo fail
+        up = exif.upright(img)
+        w, h = up.size
+        gray = up.convert("L")
     long_side = max(w, h)
     if long_side > max_long_side:
         s = max_long_side / long_side
@@ -133,7 +121,11 @@ def load_gray(data: bytes, max_long_side: int) -> tuple[np.ndarray, ExifCamera]:
             (max(1, round(w * s)), max(1, round(h * s))), Image.Resampling.BOX
         )  # BOX = area averaging: no aliasing, like cv2.INTER_AREA
     arr = np.ascontiguousarray(np.asarray(gray, dtype=np.uint8))
-    return arr, ExifCamera(w, h, make, model, f_mm, f35)
+    cam = ExifCamera(
+        w, h, info.make, info.model, info.focal_length_mm, info.focal_length_35mm,
+        info.focal_plane_px_per_mm,
+    )  # fmt: skip
+    return arr, cam
 
 
 def _extractor(options: FeatureOptions):

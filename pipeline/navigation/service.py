@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import exif
 from pipeline.navigation.instructions import Instruction, PhotoChooser, make_instructions
 from pipeline.navigation.meshfile import (
     FLOORPLAN,
@@ -192,13 +193,17 @@ class Navigation:
             raise KeyError(f"no map photo shows instruction {i}")
         name = self.views.names[v]
         try:
-            img = Image.open(io.BytesIO(photos(name)))
+            data = photos(name)
+            if exif.is_heif(data):
+                exif.register_heif()
+            img = Image.open(io.BytesIO(data))
             img.load()
         except KeyError:
             raise
         except Exception as exc:  # a corrupt photo is reported, not fatal to the service
             raise KeyError(f"photo {name!r} cannot be read: {exc}") from None
-        img = img.convert("RGB")
+        # Upright, as the mapper decoded it: the camera and pose below are of that frame.
+        img = exif.upright(img).convert("RGB")
         cam = self.views.camera(v)
         if img.width != cam.width and max_width >= cam.width:
             img = img.resize((cam.width, cam.height))
