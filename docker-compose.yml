@@ -8,7 +8,7 @@
 # Every setting comes from the environment (.env); the INDOORNAV_* names are the ones
 # contracts/settings.py reads, RAY_ADDRESS the one pipeline/parallel.py reads.
 # tests/test_deploy_compose.py checks this file against the code (no Docker engine needed).
-# Sizing, and why the object store is versitygw: deploy/README.md.
+# Sizing, and why the object store is MinIO built from source: deploy/README.md.
 
 name: indoornav
 
@@ -71,21 +71,24 @@ x-ray-node: &ray-node
     - /scratch
 
 services:
-  # The object store: versitygw (maintained, Apache-2.0) serving S3 from a directory
-  # of its volume (the posix backend: a bucket is a directory, an object a file).
-  # Global options come before the backend. The account is its root user's.
+  # The object store: MinIO, built from its Go module at a pinned version (the one the
+  # tests race conditional writes on; deploy/minio.Dockerfile), serving S3 from its
+  # volume as a single drive. The services log in with its root account.
   s3:
-    image: versity/versitygw:${VERSITYGW_TAG:-v1.7.0}
-    command: ["--port", ":9000", "--health", "/healthz", "posix", "/data"]
+    image: indoornav-minio:v0.0.0-20260212201848-7aac2a2c5b7c
+    build:
+      context: .
+      dockerfile: deploy/minio.Dockerfile
+    command: ["server", "/data", "--address", ":9000", "--console-address", ":9001"]
     environment:
-      ROOT_ACCESS_KEY: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
-      ROOT_SECRET_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
-      VGW_REGION: ${INDOORNAV_S3_REGION:-us-east-1}
+      MINIO_ROOT_USER: ${MINIO_ROOT_USER:?set MINIO_ROOT_USER in .env}
+      MINIO_ROOT_PASSWORD: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in .env}
+      MINIO_SITE_REGION: ${INDOORNAV_S3_REGION:-us-east-1}
     volumes:
       - s3-data:/data
     healthcheck:
-      # The image is Alpine: busybox wget.
-      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9000/healthz"]
+      # Unauthenticated; the image has curl for it.
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:9000/minio/health/ready"]
       interval: 5s
       timeout: 5s
       retries: 12

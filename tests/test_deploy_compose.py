@@ -1,12 +1,14 @@
-"""docker-compose.yml and the two Dockerfiles checked against the code, standing in for
+"""docker-compose.yml and the Dockerfiles checked against the code, standing in for
 `docker compose up` (no Docker engine runs here): it parses (and `docker compose config`
 renders it, where the compose plugin is installed); every variable comes from .env.example
 (or has a default); every image is pinned by a tag and none comes from the MinIO
-repositories Docker Hub no longer serves; every service's image or build, command, ports
-and environment agree with what the code reads (contracts/settings.py, RAY_ADDRESS of
-pipeline/parallel.py, the Celery app and queue, the S3 settings); Redis needs its
-password and every client's URL carries it (production settings without it are
-refused); both images install the package, and the services image builds the web client
+repositories Docker Hub no longer serves; the object store is MinIO built from its Go
+module by deploy/minio.Dockerfile, at the version the tests run, as a non-root user with
+a healthcheck; every service's image or build, command, ports and environment agree
+with what the code reads (contracts/settings.py, RAY_ADDRESS of pipeline/parallel.py,
+the Celery app and queue, the S3 settings); Redis needs its password and every client's
+URL carries it (production settings without it are refused); both project images
+install the package, and the services image builds the web client
 in a Node stage and copies web/dist where the gateway serves it from; every service has a
 healthcheck, the services' on /healthz, which answers 200 only when the store and Redis
 do; depends_on conditions point at real services; every module the code imports is a
@@ -43,7 +45,9 @@ PROJECT_IMAGES = {
     "deploy/services.Dockerfile": {"api", "localize", "route", "dashboard", "gateway"},
     "deploy/worker.Dockerfile": {"ray-head", "ray-worker", "worker"},
 }
-THIRD_PARTY = {"s3", "redis"}
+# The object store: MinIO, built from source (its Docker Hub images are gone).
+S3_DOCKERFILE = "deploy/minio.Dockerfile"
+THIRD_PARTY = {"redis"}
 # Removed from Docker Hub in September 2026 (the MinIO server is archived since April).
 REMOVED_IMAGES = {"minio/minio", "minio/mc"}
 # What the test puts in place of .env.example's placeholders: secrets fit for production.
@@ -141,7 +145,7 @@ def _settings(svc: dict) -> Settings:
 
 
 def test_parses_and_every_variable_is_documented(compose):
-    assert set(compose["services"]) == set().union(*PROJECT_IMAGES.values()) | THIRD_PARTY
+    assert set(compose["services"]) == set().union(*PROJECT_IMAGES.values()) | THIRD_PARTY | {"s3"}
     # Every variable of .env.example is used, and nothing used is undocumented.
     assert set(_env_example()) == compose["_used_vars"]
 
@@ -188,9 +192,9 @@ def _image_ref(ref: str) -> tuple[str, str | None]:
 
 
 def _dockerfile_images() -> dict[str, list[str]]:
-    """Every FROM image of the two Dockerfiles (stages named by an earlier FROM aside)."""
+    """Every FROM image of the Dockerfiles (stages named by an earlier FROM aside)."""
     out = {}
-    for dockerfile in PROJECT_IMAGES:
+    for dockerfile in [*PROJECT_IMAGES, S3_DOCKERFILE]:
         stages, images = set(), []
         for m in re.finditer(r"^FROM\s+(\S+)(?:\s+AS\s+(\S+))?", (ROOT / dockerfile).read_text(),
                              re.M | re.I):  # fmt: skip
@@ -213,7 +217,7 @@ def test_every_image_is_pinned_and_still_served(services):
         assert not repo.startswith("minio/"), f"{ref}: MinIO's Docker Hub images are gone"
     # The tags .env.example gives are the ones the file defaults to.
     raw = COMPOSE.read_text()
-    for var in ("VERSITYGW_TAG", "REDIS_TAG"):
+    for var in ("REDIS_TAG",):
         default = re.search(r"\$\{" + var + r":-([^}]+)\}", raw).group(1)
         assert _env_example()[var] == default, var
 
@@ -324,28 +328,76 @@ def test_services_image_builds_the_web_client():
 def test_store_settings_agree_with_the_s3_server(services):
     s3 = services["s3"]
     argv = _argv(s3)
-    # versitygw: global options first, then the backend and its directory (the volume).
-    api_port = _opt(argv, "--port").lstrip(":")
-    backend = argv.index("posix")
-    assert _opt(argv[:backend], "--port") and argv[backend + 1] == "/data"
+    # minio server DIR --address :PORT: its data directory is the volume.
+    assert argv[:2] == ["server", "/data"], argv
+    api_port = _opt(argv, "--address").rpartition(":")[2]
     assert any(v.endswith(":/data") for v in s3["volumes"]), "objects live on a volume"
     env = s3["environment"]
     for name in set().union(*PROJECT_IMAGES.values()):
         s = _settings(services[name])
         assert s.store == "s3", name
         assert s.s3_endpoint == f"s3:{api_port}", name
-        assert s.s3_access_key == env["ROOT_ACCESS_KEY"], name
-        assert s.s3_secret_key == env["ROOT_SECRET_KEY"], name
-        assert s.s3_region == env["VGW_REGION"], name
+        assert s.s3_access_key == env["MINIO_ROOT_USER"], name
+        assert s.s3_secret_key == env["MINIO_ROOT_PASSWORD"], name
+        assert s.s3_region == env["MINIO_SITE_REGION"], name
         assert s.s3_secure is False, name
     # No one-shot container makes the bucket: whatever opens the store first does.
     from contracts.storage import S3Store, open_store
 
     assert inspect.signature(S3Store).parameters["create_bucket"].default is True
     assert "create_bucket" not in inspect.getsource(open_store)
-    # The healthcheck asks the path the server was told to answer.
-    health = _opt(argv[:backend], "--health")
-    assert health and f"http://127.0.0.1:{api_port}{health}" in s3["healthcheck"]["test"]
+    # The healthcheck asks MinIO's unauthenticated readiness path on that port.
+    assert f"http://127.0.0.1:{api_port}/minio/health/ready" in s3["healthcheck"]["test"]
+
+
+_MINIO_MODULE = re.compile(r"github\.com/minio/minio@(v[0-9A-Za-z.+-]+)")
+
+
+def test_s3_is_minio_built_from_the_pinned_module(services):
+    """The map store needs atomic conditional writes (tests/test_mapstore.py races them):
+    the deployment builds MinIO from its Go module at the very version scripts/setup.sh
+    builds for those tests, in a pinned Go image, and runs it as a non-root user."""
+    s3 = services["s3"]
+    assert s3["build"] == {"context": ".", "dockerfile": S3_DOCKERFILE}
+    stages = _stages(S3_DOCKERFILE)
+    assert len(stages) == 2, "a Go build stage and a runtime stage"
+    build, final = stages
+    repo, tag = _image_ref(build["image"])
+    assert repo == "golang" and re.fullmatch(r"1\.\d+\.\d+-bookworm", tag), build["image"]
+    # The module version: pinned (a pseudo-version or a release, never @latest), the same
+    # in the Dockerfile, in scripts/setup.sh (the tests' binary) and in the image's tag.
+    runs = [arg for word, arg in build["steps"] if word == "RUN"]
+    install = [r for r in runs if "go install" in r]
+    assert len(install) == 1 and "CGO_ENABLED=0" in install[0], install
+    versions = set(_MINIO_MODULE.findall(install[0]))
+    assert len(versions) == 1, install
+    version = versions.pop()
+    assert re.fullmatch(r"v\d+\.\d+\.\d+(-[0-9]{14}-[0-9a-f]{12})?", version), version
+    setup = set(_MINIO_MODULE.findall((ROOT / "scripts" / "setup.sh").read_text()))
+    assert setup == {version}, f"scripts/setup.sh builds {setup}, the deployment {version}"
+    assert _image_ref(s3["image"]) == ("indoornav-minio", version), s3["image"]
+    # The runtime stage: only the binary from the build stage, run by a non-root user,
+    # no console, no self-update, its own healthcheck on the readiness path.
+    assert any(word == "COPY" and arg.startswith(f"--from={build['name']} /go/bin/minio ")
+               for word, arg in final["steps"]), "the runtime copies the built binary"  # fmt: skip
+    users = [arg for word, arg in final["steps"] if word == "USER"]
+    assert users and users[-1] not in ("root", "0"), "MinIO runs as a non-root user"
+    runs = [arg for word, arg in final["steps"] if word == "RUN"]
+    assert any(re.search(r"\buseradd\b.*\b" + re.escape(users[-1]) + r"\b", r) for r in runs)
+    env = " ".join(arg for word, arg in final["steps"] if word == "ENV")
+    assert "MINIO_BROWSER=off" in env and "MINIO_UPDATE=off" in env, env
+    assert "MINIO_ROOT_PASSWORD" not in env, "the root account comes from compose's .env"
+    health = [arg for word, arg in final["steps"] if word == "HEALTHCHECK"]
+    assert health and "/minio/health/ready" in health[0], health
+    tool = s3["healthcheck"]["test"][1]
+    assert any(re.search(r"apt-get install .*\b" + re.escape(tool) + r"\b", r) for r in runs)
+    entry = [json.loads(arg) for word, arg in final["steps"] if word == "ENTRYPOINT"]
+    assert entry == [["minio"]], entry
+    # The build context sends nothing: the image takes MinIO from the Go module proxy.
+    ignore = (ROOT / "deploy" / "minio.Dockerfile.dockerignore").read_text().splitlines()
+    assert [p.strip() for p in ignore if p.strip() and not p.startswith("#")] == ["*"]
+    assert not any(word in ("COPY", "ADD") and not arg.startswith("--from=")
+                   for stage in stages for word, arg in stage["steps"])  # fmt: skip
 
 
 def test_queue_settings_agree_with_redis_and_the_workers(services):
