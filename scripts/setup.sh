@@ -34,16 +34,15 @@ if ! command -v npm >/dev/null; then
 fi
 (cd web && npm ci --no-audit --no-fund --loglevel=error && npm run --silent build)
 
-# Real S3 servers for the storage tests (tests/conftest.py, real_s3_server): MinIO, and
-# versitygw, the one docker-compose.yml deploys; each built from its Go module, pinned,
-# into a cache outside the work tree, so a fresh clone on this machine (CI) reuses it.
-# Skipped when built (a `module` file beside the binary names what it was built from).
-# First build on this 2-core machine, shared with other work (load 5-20): 10.5 min for
-# MinIO (470 CPU-s), 6.5 for versitygw (150 CPU-s). Without Go, or if a build fails,
-# those tests are skipped (they say why) and the rest run on moto.
+# A real S3 server for the storage tests (tests/conftest.py, real_s3_server): MinIO, built
+# from its Go module at the version deploy/minio.Dockerfile deploys (the tests race its
+# conditional writes), into a cache outside the work tree, so a fresh clone on this
+# machine (CI) reuses it. Skipped when built (a `module` file beside the binary names
+# what it was built from). First build on this 2-core machine, shared with other work
+# (load 5-20): 10.5 min (470 CPU-s). Without Go, or if the build fails, those tests are
+# skipped (they say why) and the rest run on moto.
 S3_SERVERS_CACHE="${INDOORNAV_CACHE:-$HOME/.cache/indoornav}/s3-servers"
-for server in "minio github.com/minio/minio@v0.0.0-20260212201848-7aac2a2c5b7c" \
-              "versitygw github.com/versity/versitygw/cmd/versitygw@v1.7.0"; do
+for server in "minio github.com/minio/minio@v0.0.0-20260212201848-7aac2a2c5b7c"; do
   read -r name module <<<"$server"
   dir="$S3_SERVERS_CACHE/$name"
   if [ -x "$dir/$name" ] && [ "$(cat "$dir/module" 2>/dev/null)" = "$module" ]; then

@@ -87,8 +87,8 @@ def s3_endpoint(tmp_path_factory) -> Iterator[str]:
 
 
 # Real S3 servers, built from their Go modules by scripts/setup.sh into a cache outside the
-# work tree (a fresh clone, as CI makes, reuses it): MinIO, and versitygw, the server
-# docker-compose.yml deploys. INDOORNAV_CACHE moves the cache.
+# work tree (a fresh clone, as CI makes, reuses it): MinIO, at the version
+# docker-compose.yml deploys (deploy/minio.Dockerfile). INDOORNAV_CACHE moves the cache.
 S3_SERVERS_CACHE = (
     Path(os.environ.get("INDOORNAV_CACHE") or Path.home() / ".cache" / "indoornav") / "s3-servers"
 )
@@ -96,7 +96,7 @@ S3_SERVERS_CACHE = (
 
 @pytest.fixture(scope="session")
 def real_s3_server(tmp_path_factory) -> Iterator:
-    """`real_s3_server("minio" | "versitygw")`: that server on a free loopback port,
+    """`real_s3_server("minio")`: that server on a free loopback port,
     started once a session, as (endpoint "host:port", access key, secret key); the test
     is skipped when scripts/setup.sh has not built it ({S3_SERVERS_CACHE}/NAME/NAME)."""
     import urllib.request
@@ -108,22 +108,18 @@ def real_s3_server(tmp_path_factory) -> Iterator:
     def start(name: str) -> tuple[str, str, str]:
         if name in started:
             return started[name]
+        if name != "minio":
+            raise ValueError(f"no real S3 server {name!r}: scripts/setup.sh builds minio only")
         exe = S3_SERVERS_CACHE / name / name
         if not exe.exists():
             pytest.skip(f"{exe} is not built (scripts/setup.sh builds it with go)")
         port, d = free_port(), tmp_path_factory.mktemp(name)
-        if name == "minio":
-            argv = [str(exe), "server", str(d / "data"), "--quiet", "--address",
-                    f"127.0.0.1:{port}", "--console-address", f"127.0.0.1:{free_port()}"]  # fmt: skip
-            env = {"MINIO_ROOT_USER": access, "MINIO_ROOT_PASSWORD": secret,
-                   "MINIO_BROWSER": "off", "MINIO_UPDATE": "off"}  # fmt: skip
-            health = "/minio/health/ready"
-        else:  # as docker-compose.yml runs it
-            (d / "data").mkdir()
-            argv = [str(exe), "--port", f"127.0.0.1:{port}", "--health", "/healthz", "--quiet",
-                    "posix", str(d / "data")]  # fmt: skip
-            env = {"ROOT_ACCESS_KEY": access, "ROOT_SECRET_KEY": secret}
-            health = "/healthz"
+        # As deploy/minio.Dockerfile runs it, on loopback.
+        argv = [str(exe), "server", str(d / "data"), "--quiet", "--address",
+                f"127.0.0.1:{port}", "--console-address", f"127.0.0.1:{free_port()}"]  # fmt: skip
+        env = {"MINIO_ROOT_USER": access, "MINIO_ROOT_PASSWORD": secret,
+               "MINIO_BROWSER": "off", "MINIO_UPDATE": "off"}  # fmt: skip
+        health = "/minio/health/ready"
         log = open(d / "server.log", "wb")  # noqa: SIM115 (lives as long as the server)
         proc = subprocess.Popen(argv, cwd=d, env={**os.environ, **env}, stdout=log,
                                 stderr=subprocess.STDOUT)  # fmt: skip

@@ -1,6 +1,6 @@
 """Both object-store backends behave the same: local directory and S3, on moto's server
-and on real ones (MinIO, and versitygw, the server docker-compose.yml deploys) where
-scripts/setup.sh has built them (tests/conftest.py, real_s3_server)."""
+and on a real one (MinIO, the server docker-compose.yml deploys, at the same version)
+where scripts/setup.sh has built it (tests/conftest.py, real_s3_server)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from contracts.settings import Settings
 from contracts.storage import LocalStore, NotFound, ObjectStore, S3Store, open_store
 
-S3_SERVERS = ["moto", "minio", "versitygw"]
+S3_SERVERS = ["moto", "minio"]
 
 
 def _s3_server(request, name: str) -> tuple[str, str, str]:
