@@ -140,11 +140,15 @@ def _extractor(options: FeatureOptions):
 
 
 def _read(name: str, photo: Photo) -> bytes | PhotoFailure:
+    """The photo's bytes, or why this one photo cannot be read (no such file, no such key:
+    a KeyError, as the store's NotFound is). Any other error, such as an unreachable
+    store, fails the task: Ray runs it again, then the job retries; a photo is never
+    dropped from a build because the store blinked."""
     try:
         return photo.read_bytes()
-    except FileNotFoundError as exc:
+    except OSError as exc:
         return PhotoFailure(name, f"unreadable: {exc.strerror or exc}")
-    except Exception as exc:  # the store's errors: no such key, refused, unreachable
+    except KeyError as exc:
         return PhotoFailure(name, f"unreadable: {type(exc).__name__}: {exc}")
 
 
