@@ -433,6 +433,7 @@ def test_contributor_captures_uploads_through_a_cut_and_a_reload_and_sees_feedba
 
     page.goto(f"{base}/app/?map={m}&contribute#token={token}")
     page.wait_for_selector("#screen-contribute:not([hidden])")
+    assert page.evaluate("() => navigator.serviceWorker.ready.then(r => !!r.active)")
     # The map is published: the photos are added to it.
     page.wait_for_function(
         "() => /has a map/.test(document.getElementById('c-mode-note').textContent)"
@@ -506,15 +507,19 @@ def test_contributor_captures_uploads_through_a_cut_and_a_reload_and_sees_feedba
     assert page.get_attribute("#u-text", "data-stored") == "6"
     shot("05_upload_cut")
 
-    # The page is reloaded while the connection is still down: the photos were kept.
+    # The phone goes offline and the page is opened again meanwhile: the app shell comes
+    # from the service worker's cache, the photos and the session from IndexedDB.
+    ctx.set_offline(True)
     page.reload()
     page.wait_for_selector("#screen-upload:not([hidden])")
     page.wait_for_selector("#u-problem:not([hidden])", timeout=60_000)
+    assert "You are offline" in page.inner_text("#u-problem-text")
     assert page.get_attribute("#u-text", "data-stored") == "6"
     assert page.get_attribute("#u-text", "data-total") == str(total)
     shot("06_upload_reloaded_offline")
+    # The connection is back: the upload goes on by itself (the browser's "online").
     page.unroute("**/uploads/*/photos/*")
-    page.click("#u-retry")
+    ctx.set_offline(False)
 
     # The rest goes up (only the rest), the job is queued and its progress shown.
     page.wait_for_selector("#u-job:not([hidden])", timeout=120_000)

@@ -219,6 +219,11 @@ export function wireContributeLink(): void {
 export async function startContribute(): Promise<void> {
   document.body.dataset.mode = "contribute";
   document.title = "indoornav · photograph this building";
+  // The app shell from the cache when the page is opened again without a connection: the
+  // photos waiting in IndexedDB are shown, and go up when it is back.
+  if ("serviceWorker" in navigator && window.isSecureContext) {
+    navigator.serviceWorker.register("sw.js", { scope: "./" }).catch(() => {});
+  }
   wire();
   C.map = new URLSearchParams(location.search).get("map") ?? "";
   ($("c-map") as HTMLInputElement).value = C.map;
@@ -481,6 +486,7 @@ async function setPhase(phase: number): Promise<void> {
   C.lastBatch = [];
   renderCapture();
   $("h-capture").focus({ preventScroll: true });
+  window.scrollTo(0, 0); // the new step's guidance, not the buttons it was chosen with
 }
 
 async function dropFlagged(): Promise<void> {
