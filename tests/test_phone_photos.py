@@ -436,6 +436,18 @@ def test_instruction_photos_are_drawn_upright(phone_map, phone_set, small_scene,
             assert diff[path].mean() < 10.0
     assert drawn >= 1  # at least one of them shows the path
 
+    # A map built before mapping honoured the tag saw a photo as stored: its camera has the
+    # stored shape, and the photo is still drawn as stored, not turned away from its pose.
+    def tag_ignored(name: str) -> bytes:
+        im = Image.open(small_scene / "images" / name)
+        ex = im.getexif()
+        ex[exif.ORIENTATION] = 6
+        return _encode(np.asarray(im.convert("RGB")), ex.tobytes())
+
+    old = Image.open(io.BytesIO(nav.instruction_image(nr, 0, tag_ignored)))
+    diff = np.abs(np.asarray(old, float) - np.asarray(b, float)).mean()
+    assert old.size == (800, 600) and diff < 4.0, diff
+
 
 # --- the web client's shrunk localisation photo (web/src/photo.ts) --------------------------
 

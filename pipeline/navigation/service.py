@@ -47,6 +47,11 @@ class NavigationMissing(FileNotFoundError):
     """The map version has no navigation artefacts (built without them, or not metric)."""
 
 
+def _shape_of(size: tuple[int, int], cam) -> bool:
+    """Whether an image of `size` has the camera's aspect ratio (within 1%)."""
+    return abs(size[0] / size[1] - cam.width / cam.height) <= 0.01 * cam.width / cam.height
+
+
 def photos_from_dir(directory: str | Path) -> PhotoSource:
     """A photo source reading `directory/<name>`."""
     root = Path(directory)
@@ -202,9 +207,14 @@ class Navigation:
             raise
         except Exception as exc:  # a corrupt photo is reported, not fatal to the service
             raise KeyError(f"photo {name!r} cannot be read: {exc}") from None
-        # Upright, as the mapper decoded it: the camera and pose below are of that frame.
-        img = exif.upright(img).convert("RGB")
         cam = self.views.camera(v)
+        # Upright, as the mapper decoded it: the camera and pose below are of that frame.
+        # A map built before mapping honoured the Orientation tag saw a sideways photo as
+        # stored: its camera has the stored shape, and the photo is drawn as stored.
+        up = exif.upright(img)
+        if up.size != img.size and _shape_of(img.size, cam) and not _shape_of(up.size, cam):
+            up = img
+        img = up.convert("RGB")
         if img.width != cam.width and max_width >= cam.width:
             img = img.resize((cam.width, cam.height))
         if img.width > max_width:
