@@ -5,6 +5,7 @@ combination. Fast: no map is built here (tests/test_localization_scene.py does t
 from __future__ import annotations
 
 import io
+import math
 
 import numpy as np
 import pycolmap
@@ -51,7 +52,8 @@ def test_exif_focal_prior_in_pixels():
     grey, prior = decode(jpeg(f35=28))
     assert grey.shape == (600, 800)
     assert prior.source == "exif_35mm"
-    assert prior.focal_px == pytest.approx(28 / 36 * 800)
+    # The EXIF/CIPA reading (pipeline.exif): 35 mm equivalent over the film's diagonal.
+    assert prior.focal_px == pytest.approx(28 * math.hypot(800, 600) / math.hypot(36, 24))
     assert prior.make == "Maker"
 
 

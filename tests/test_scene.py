@@ -14,6 +14,7 @@ import pytest
 from PIL import Image
 from shapely.geometry import LineString, shape
 
+from pipeline import exif
 from pipeline.geometry import Pose
 from pipeline.scene import generate as gen
 from pipeline.scene import layout as lay
@@ -44,13 +45,15 @@ def test_photos_carry_exif_focal_and_camera(small_scene):
     meta = _load(small_scene, "scene.json")
     im = Image.open(small_scene / "images" / "0000.jpg")
     assert im.size == (meta["camera"]["width"], meta["camera"]["height"])
-    exif = im.getexif()
-    sub = exif.get_ifd(0x8769)
-    assert exif[0x010F] == meta["camera"]["make"] and exif[0x0110] == meta["camera"]["model_name"]
+    tags = im.getexif()
+    sub = tags.get_ifd(0x8769)
+    assert tags[0x010F] == meta["camera"]["make"] and tags[0x0110] == meta["camera"]["model_name"]
     assert float(sub[0x920A]) == pytest.approx(meta["camera"]["focal_length_mm"], abs=1e-3)
     f35 = sub[0xA405]
-    # COLMAP's reading of the 35 mm equivalent gives the true focal length in pixels.
-    assert f35 / 36.0 * max(im.size) == pytest.approx(meta["camera"]["params"][0], rel=0.02)
+    # The EXIF/CIPA reading of the 35 mm equivalent (COLMAP's too) gives the true focal
+    # length in pixels, to the tag's whole millimetre.
+    got = exif.focal_px_from_35mm(f35, *im.size)
+    assert got == pytest.approx(meta["camera"]["params"][0], rel=0.01)
 
 
 def test_photographer_protocol(small_scene):

@@ -27,9 +27,9 @@ from pipeline.shortest_path import VisibilityGraph, free_space
 
 SCHEMA = "indoornav-scene/1"
 # Bumped when the same seed renders other photos (2: turns while walking on; 3: notices
-# between the posters on the walls), so that an
-# older render is not reused.
-GENERATOR = 3
+# between the posters on the walls; 4: the EXIF 35 mm focal tag by the CIPA reading, 27
+# instead of 28 mm, same pixels), so that an older render is not reused.
+GENERATOR = 4
 AGENT_RADIUS = 0.25
 MAKE, MODEL = "IndoorNav", "RenderCam 4:3"
 SENSOR_WIDTH_MM = 6.4  # a typical phone main sensor
