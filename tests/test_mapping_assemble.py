@@ -159,7 +159,12 @@ def test_write_bundle_writes_every_file_of_the_format(tmp_path):
 
 
 def test_write_bundle_notes_a_missing_localisation_index(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "pipeline.localization.index", None)  # import fails
+    import pipeline.localization
+
+    # The import fails: no module, and none on the package either (an earlier test may
+    # have imported it, which sets the attribute `from ... import index` would find).
+    monkeypatch.setitem(sys.modules, "pipeline.localization.index", None)
+    monkeypatch.delattr(pipeline.localization, "index", raising=False)
     out = tmp_path / "v1"
     with workspace(out, "test-assemble-") as ws:
         c = _contents(ws, tmp_path, kind="grow", gcp=None, options=BuildOptions())
