@@ -521,7 +521,8 @@ def test_the_clients_shrunk_photo_localises_like_the_original(
         for i, q in enumerate(positives):
             original = _phone_original(q["bytes"], 6 if i == 0 else None)
             sent, fields = client_query(original)
-            assert fields == {"focal_35mm": "28"}
+            f35 = exif.read_exif(Image.open(io.BytesIO(q["bytes"]))).focal_length_35mm
+            assert fields == {"focal_35mm": str(int(f35))}  # the render's tag, whatever it is
             assert Image.open(io.BytesIO(sent)).size == (1600, 1200)
             assert len(sent) < len(original) / 2
             a, b = post(original, {}), post(sent, fields)
@@ -593,4 +594,5 @@ def test_the_web_clients_rule_under_node(tmp_path, small_scene):
     got = json.loads(r.stdout)
     assert (got["max"], got["q"]) == (QUERY_MAX_SIDE, QUERY_JPEG_QUALITY)
     assert [tuple(s) for s in got["fit"]] == [fit_within(w, h) for w, h in sizes]
-    assert got["focal"] == {"scene": 28, "le": 26, "be": 30, "none": None, "png": None}
+    scene_f35 = exif.read_exif(Image.open(files["scene"])).focal_length_35mm
+    assert got["focal"] == {"scene": scene_f35, "le": 26, "be": 30, "none": None, "png": None}
