@@ -15,7 +15,9 @@ from shapely.geometry import Point, Polygon, box
 from pipeline.navigation.floorplan import (
     FloorplanError,
     FloorplanParams,
+    Obstacle,
     Rays,
+    _extend_behind,
     clean_cloud,
     cluster_obstacles,
     floor_and_ceiling,
@@ -433,6 +435,62 @@ def test_solid_shadows_find_a_plain_box_and_nothing_in_the_open():
     assert solid_shadows(grid, room, P) == []
 
 
+def _slab_seen(pts, cam, lo, hi) -> np.ndarray:
+    """Mask of the points whose segment from `cam` does not pass through the box lo..hi."""
+    d = pts - cam
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (lo - cam) / d, (hi - cam) / d
+    tmin = np.nanmax(np.minimum(t0, t1), axis=1)
+    tmax = np.nanmin(np.maximum(t0, t1), axis=1)
+    return ~((tmax >= np.maximum(tmin, 0)) & (tmin < 1 - 1e-3))
+
+
+def test_extend_behind_takes_a_wall_cabinet_to_the_wall_and_not_along_it():
+    """A plain cabinet against the west wall (0.5 m deep, 2 m long, 1 m tall) is seen from
+    the room only: points on its front and the front edge of its top, and on the wall above
+    it. Its cluster is the front strip; what the front hides is the rest of it."""
+    rng = np.random.default_rng(11)
+    W, D = 8.0, 6.0
+    cab = (0.0, 2.0, 0.5, 4.0, 1.0)  # x0, z0, x1, z1, height
+    x0, z0, x1, z1, h = cab
+    parts = [_wall_points(0, 0, W, D, n=500, y=(0.02, 2.8), noise=0.0, seed=11)]
+    west = parts[0]
+    behind = (west[:, 0] < 0.01) & (west[:, 2] > z0) & (west[:, 2] < z1) & (west[:, 1] < h)
+    parts[0] = west[~behind]  # the wall behind the cabinet is hidden below its top
+    parts.append(np.column_stack([rng.uniform(0.1, W - 0.1, 1500), np.zeros(1500),
+                                  rng.uniform(0.1, D - 0.1, 1500)]))  # fmt: skip
+    floor = parts[-1]
+    parts[-1] = floor[~((floor[:, 0] < x1) & (floor[:, 2] > z0) & (floor[:, 2] < z1))]
+    front = np.column_stack([np.full(300, x1), rng.uniform(0.05, h, 300), rng.uniform(z0, z1, 300)])
+    top = np.column_stack([rng.uniform(x1 - 0.1, x1, 100), np.full(100, h), rng.uniform(z0, z1, 100)])
+    pts = np.vstack(parts + [front, top])
+    cams = np.array([[x, 1.5, z] for x in (2.0, 4.0, 6.0) for z in (1.0, 3.0, 5.0)])
+    lo, hi = np.array([x0, 0.0, z0]), np.array([x1 - 1e-3, h - 1e-3, z1])
+    op, oc = [], []
+    for k, cam in enumerate(cams):
+        seen = np.flatnonzero(_slab_seen(pts, cam, lo, hi))
+        op.append(seen)
+        oc.append(np.full(len(seen), k))
+    room = box(0, 0, W, D)
+    grid = carve(pts, cams, np.concatenate(op), np.concatenate(oc), P.occupancy,
+                 bounds=room.buffer(0.1).bounds)  # fmt: skip
+    strip = box(x1 - 0.1, z0, x1, z1)
+    obstacles = [Obstacle(strip, h, 400, (-1.0, 0.0))]
+    assert _extend_behind(obstacles, grid, room, P) == 1
+    footprint = box(x0, z0, x1, z1)
+    grown = obstacles[0].polygon
+    assert grown.intersection(footprint).area > 0.9 * footprint.area
+    assert grown.difference(footprint.buffer(0.1)).area < 0.05  # not along the wall
+    # Seen from both sides (no agreed viewing direction), nothing is assumed behind it.
+    both = [Obstacle(strip, h, 400, None)]
+    assert _extend_behind(both, grid, room, P) == 0 and both[0].polygon.equals(strip)
+    # An obstacle in the open seen from one side: the rays crossed low behind it.
+    post = box(4.9, 2.9, 5.0, 3.1)
+    alone = [Obstacle(post, 1.0, 50, (1.0, 0.0))]
+    _extend_behind(alone, grid, room, P)
+    assert alone[0].polygon.difference(post).area < 0.05
+
+
 # --- 8-9: unknown area, cell masks, walkable area --------------------------------------------
 
 
@@ -447,6 +505,13 @@ def test_mask_to_polygon_area_is_cells_times_cell_area():
     cx, cz = origin[0] + (i + 0.5) * cell, origin[1] + (j + 0.5) * cell
     assert (shapely.contains_xy(poly, cx, cz) == mask).all()
     assert mask_to_polygon(np.zeros((5, 5), bool), origin, cell).is_empty
+    # A block with one hole, at an origin and cell no float holds exactly: one polygon
+    # with one hole, not strips (placed before the union, their edges missed by 1e-17).
+    block = np.zeros((40, 40), bool)
+    block[5:20, 3:30] = True
+    block[12, 10] = False
+    poly = mask_to_polygon(block, np.array([-0.07712345, -0.1960415711834996]), cell)
+    assert poly.geom_type == "Polygon" and len(poly.interiors) == 1
 
 
 def _west_half_grid():
@@ -482,7 +547,9 @@ def test_unknown_area_is_where_no_ray_went_and_no_camera_stood():
     # add nothing east of it (measured: 0.025 m^2 less unknown, all west of x = 4.9).
     looked = view_sectors(cams, pts, op, oc, grid)
     with_looked = unknown_area(grid, room, cams[:, [0, 2]], P, looked)
-    assert with_looked.within(unknown.buffer(1e-6))
+    # (Both outlines are simplified by simplify_m, each on its own: an edge may move by
+    # that much.)
+    assert with_looked.within(unknown.buffer(P.simplify_m))
     assert unknown.difference(with_looked).area < 0.05
     assert with_looked.intersection(east).area == pytest.approx(unknown.intersection(east).area)
     # Pieces smaller than unknown_min_m2 are left to the rest of the plan.

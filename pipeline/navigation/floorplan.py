@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import shapely
+import shapely.affinity
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -151,6 +152,16 @@ class FloorplanParams:
     # ... and at least this long (m): the small scene's pillar face is a 0.27 m strip of
     # points within 1 px (NavigationParams; 0.37 m with those up to 4 px).
     thin_long_m: float = 0.2
+    # With the rays, an obstacle seen from one side only (its viewing directions agree,
+    # `view_agree`) is extended away from its viewers over the cells no ray crossed lower
+    # than `behind_drop_m` under its height (what its front hides), up to `behind_max_m`
+    # behind it, the room's edge, or the first `behind_gap_cells` + 1 cells in a row that
+    # a lower ray crossed. A cabinet whose top and front were seen reaches the wall behind
+    # it this way; the 0.4 m of `thin_depth_m` is then the least depth of a thin face.
+    # 0: off.
+    behind_max_m: float = 1.5
+    behind_drop_m: float = 0.2
+    behind_gap_cells: int = 1
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
@@ -417,6 +428,72 @@ def _extrude_thin(obstacles: list, room: Polygon, p: FloorplanParams) -> int:
         poly = _as_polygon(shapely.union_all([o.polygon, slab]).intersection(room))
         if isinstance(poly, Polygon) and not poly.is_empty:
             obstacles[k] = Obstacle(poly, o.height_m, o.n_points, o.view_dir)
+            n += 1
+    return n
+
+
+def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> int:
+    """Stage 7a (with the rays): each obstacle seen from one side grows over what its front
+    hides (FloorplanParams.behind_*). From every grid cell of its outline, a march away
+    from its viewers takes the cells whose lowest ray passed at least its height less
+    `behind_drop_m` above the floor; the march ends at the room's edge, at `behind_max_m`,
+    or after more than `behind_gap_cells` cells in a row crossed lower. Heights are above
+    the floor. Returns how many obstacles grew."""
+    op = grid.params
+    c = op.cell_m
+    nx, nz, nb = grid.shape
+    crossed = grid.passes > 0
+    lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb) * op.band_m
+    gx, gz = grid.centres()
+    X, Z = np.meshgrid(gx, gz, indexing="ij")
+    inside = shapely.contains_xy(room, X, Z)
+    steps = int(np.ceil(p.behind_max_m / c))
+    n = 0
+    for k, o in enumerate(obstacles):
+        if o.view_dir is None:
+            continue
+        away = np.asarray(o.view_dir, float)
+        i0, j0, i1, j1 = (
+            np.floor((np.array(o.polygon.bounds) - np.tile(grid.origin, 2)) / c).astype(int)
+        )
+        ii, jj = np.meshgrid(np.arange(max(i0, 0), min(i1 + 1, nx)),
+                             np.arange(max(j0, 0), min(j1 + 1, nz)), indexing="ij")  # fmt: skip
+        ii, jj = ii.ravel(), jj.ravel()
+        own = shapely.contains_xy(o.polygon, gx[ii], gz[jj])
+        if not own.any():
+            continue
+        start = np.column_stack([gx[ii[own]], gz[jj[own]]])
+        hidden_at = o.height_m - p.behind_drop_m
+        alive = np.ones(len(start), bool)
+        misses = np.zeros(len(start), int)
+        took = []
+        for s in range(1, steps + 1):
+            q = start + away * (s * c)
+            ij = grid.cell_of(q)
+            ok = (ij[:, 0] >= 0) & (ij[:, 0] < nx) & (ij[:, 1] >= 0) & (ij[:, 1] < nz)
+            a, b = np.where(ok, ij[:, 0], 0), np.where(ok, ij[:, 1], 0)
+            alive &= ok & inside[a, b]
+            hidden = lowest[a, b] >= hidden_at - 1e-9
+            misses = np.where(hidden, 0, misses + 1)
+            alive &= misses <= p.behind_gap_cells
+            if not alive.any():
+                break
+            took.append(np.column_stack([a, b])[alive & hidden])
+        if not took or not sum(len(t) for t in took):
+            continue
+        cells = np.unique(np.vstack(took), axis=0)
+        mask = np.zeros((nx, nz), bool)
+        mask[cells[:, 0], cells[:, 1]] = True
+        grown = mask_to_polygon(mask, grid.origin, c).buffer(c / 2, join_style="mitre")
+        poly = _as_polygon(
+            shapely.union_all([o.polygon, grown]).buffer(c, join_style="mitre")
+            .buffer(-c, join_style="mitre").intersection(room)
+        )  # fmt: skip
+        if isinstance(poly, MultiPolygon):
+            poly = _largest(poly)
+        if isinstance(poly, Polygon) and not poly.is_empty and poly.area > o.polygon.area:
+            obstacles[k] = Obstacle(poly.simplify(max(p.simplify_m, c)), o.height_m,
+                                    o.n_points, o.view_dir)  # fmt: skip
             n += 1
     return n
 
@@ -957,9 +1034,11 @@ def mask_to_polygon(mask: np.ndarray, origin: np.ndarray, cell: float) -> Polygo
     ei, ej = np.nonzero(d == -1)  # run ends (exclusive)
     if len(si) == 0:
         return Polygon()
-    x0 = origin[0] + si * cell
-    strips = shapely.box(x0, origin[1] + sj * cell, x0 + cell, origin[1] + ej * cell)
-    return _as_polygon(shapely.union_all(strips))
+    # Unioned in whole cells, then placed: strips placed first meet along edges that
+    # differ in the last bits, and their union fell apart into strips with gaps.
+    strips = shapely.box(si, sj, si + 1, ej)
+    merged = _as_polygon(shapely.union_all(strips))
+    return shapely.affinity.affine_transform(merged, [cell, 0, 0, cell, origin[0], origin[1]])
 
 
 def walkable_area(
@@ -1070,6 +1149,8 @@ def build_floorplan(
     stats["clusters"] = len(obstacles)
     if p.thin_depth_m > 0:
         stats["thin_extruded"] = _extrude_thin(obstacles, room_in, p)
+    if grid is not None and p.behind_max_m > 0:  # 7a
+        stats["extended_behind"] = _extend_behind(obstacles, grid, room_in, p)
     if p.surface_min_points > 0:  # after: a surface joined to a face makes it look deep
         surf = surface_evidence if rays is not None else finite & precise & ~far
         stats["surfaces"] = _add_surfaces(obstacles, world[surf], 0.0, room_in, p)
