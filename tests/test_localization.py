@@ -144,6 +144,27 @@ def test_flat_wall_without_exif_keeps_the_map_camera():
     assert np.linalg.norm(res.pose.center - pose.center) < 0.05
 
 
+def test_flat_wall_without_exif_or_map_camera_is_not_found():
+    """With only a free focal length, a flat wall fixes the ratio of focal length to
+    distance and not each: the pose is not well determined, and the answer says so rather
+    than standing somewhere along that valley."""
+    rng = np.random.default_rng(5)
+    pose = look_pose([2.0, 1.5, 1.0], heading=30.0, pitch=0.0)
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 450.0, 800, 600)
+    pts_cam = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300),
+                               np.full(300, 4.0) + rng.normal(0, 0.01, 300)])  # fmt: skip
+    xyz = (pts_cam - pose.t) @ pose.R
+    uv = np.array([cam.img_from_cam(p) for p in pts_cam])[:, :2] + rng.normal(0, 0.5, (300, 2))
+    hyps = camera_hypotheses(FocalPrior(None, "none"), 800, 600, [])  # no map camera fits
+    res, why = best_pose(uv, xyz, hyps, PoseOptions(), 1.0, 800, 600)
+    assert res is None and why.startswith("pose not well determined"), why
+    # The same camera before a room 2-8 m deep: the focal length is determined.
+    uv, xyz, truth = _scene_points(450.0)
+    res, why = best_pose(uv, xyz, hyps, PoseOptions(), 1.0, 800, 600)
+    assert why is None and res.focal_px == pytest.approx(450.0, rel=0.02)
+    assert np.linalg.norm(res.pose.center - truth.center) < 0.05
+
+
 def test_exif_prior_of_another_phone_is_refined():
     uv, xyz, truth = _scene_points(450.0)
     map_cams = [{"model": "SIMPLE_RADIAL", "width": 800, "height": 600,

@@ -38,6 +38,19 @@ class PoseOptions:
     # and within this of the height band of the map's own photos.
     bounds_margin_m: float = 1.0
     height_margin_m: float = 1.0
+    # Without EXIF the focal length is estimated with the pose, and facing a flat wall the
+    # two trade against each other: a pose is accepted only when it is well determined.
+    # An estimated focal length is determined when the poses fitted with it held
+    # `focal_bracket` lower or higher cost more than `bracket_cost` times as much, or stand
+    # within `agree_rel` of the median distance from the camera to its inliers (3% of
+    # 5 m: 15 cm) (`unsettled`); otherwise the answer is "not found". (The map camera
+    # taken without EXIF is the assumption that the mapping phone took the photo:
+    # FOCAL_COST_GAIN.) Cost ratios measured: a synthetic flat wall 1.00; the gallery's
+    # rgb_00481 when it once stood 1.07 m off, 0.98 (map camera against the estimate);
+    # the gallery's true poses from other phones 1.24-1.27; a synthetic room 2-8 m deep, 13.
+    agree_rel: float = 0.03
+    focal_bracket: float = 0.15
+    bracket_cost: float = 1.1
 
 
 @dataclass
@@ -148,6 +161,51 @@ def estimate_pose(
     )
 
 
+def _apart(a: PoseResult, b: PoseResult, points3D: np.ndarray) -> float:
+    """How far apart two poses' centres are, as a share of the median distance from `a`'s
+    centre to its inliers."""
+    depth = np.linalg.norm(points3D[a.inlier_mask] - a.pose.center, axis=1)
+    scale = float(np.median(depth)) if len(depth) else 1.0
+    return float(np.linalg.norm(a.pose.center - b.pose.center)) / max(scale, 1e-9)
+
+
+def unsettled(
+    r: PoseResult,
+    points2D: np.ndarray,
+    points3D: np.ndarray,
+    opts: PoseOptions,
+    scale: float,
+) -> str | None:
+    """Why the pose `r`, its focal length estimated without a prior, is not well
+    determined, or None. The pose is fitted again with the focal length held at
+    1 -+ `opts.focal_bracket` times the estimate: if one of those explains the points
+    almost as well (truncated cost within `opts.bracket_cost` of the estimate's) and
+    stands more than `opts.agree_rel` away, the points do not fix the focal length, nor
+    how far the camera stands."""
+    max_px = opts.ransac_max_error_px * max(scale, 1.0)
+    own = truncated_cost(r, points2D, points3D, max_px)
+    inl = r.inlier_mask
+    for k in (1.0 - opts.focal_bracket, 1.0 + opts.focal_bracket):
+        cam = pycolmap.Camera.create_from_model_name(
+            1, r.camera.model.name, 1.0, r.camera.width, r.camera.height
+        )
+        cam.params = r.camera.params
+        cam.focal_length = r.focal_px * k
+        other = estimate_pose(points2D[inl], points3D[inl], CameraHypothesis(cam, False, "bracket"),
+                              opts, scale)  # fmt: skip
+        if other is None:
+            continue
+        ratio = truncated_cost(other, points2D, points3D, max_px) / max(own, 1e-9)
+        share = _apart(r, other, points3D)
+        if ratio <= opts.bracket_cost and share > opts.agree_rel:
+            return (
+                "pose not well determined without a focal length: a focal length "
+                f"{abs(k - 1):.0%} off explains the matches as well ({ratio:.2f} of the cost) "
+                f"from {share:.0%} of the distance away"
+            )
+    return None
+
+
 def truncated_cost(r: PoseResult, points2D: np.ndarray, points3D: np.ndarray, max_px: float):
     """Sum over all correspondences of the squared reprojection error, each capped at
     `max_px` (MSAC's score): comparable between cameras, unlike inlier counts."""
@@ -193,24 +251,30 @@ def best_pose(
                 implausible = True
         elif fixed is None or r.inliers > fixed.inliers:
             fixed = r
+    free = estimated is not None and estimated.focal_source == "estimated"  # no EXIF
+
+    def settled(r: PoseResult) -> tuple[PoseResult | None, str | None]:
+        why = unsettled(r, points2D, points3D, opts, scale) if free else None
+        return (None, why) if why else (r, None)
+
     # 5% slack: LO-RANSAC's count varies by a few percent between runs.
     if (
         estimated is not None
         and estimated.inliers >= MIN_INLIERS_FOCAL
         and (fixed is None or estimated.inliers >= 0.95 * fixed.inliers)
     ):
-        if fixed is None or estimated.focal_source != "estimated":
-            return estimated, None
+        if fixed is None or not free:
+            return settled(estimated)
         max_px = opts.ransac_max_error_px * max(scale, 1.0)
         gain = truncated_cost(estimated, points2D, points3D, max_px) / max(
             truncated_cost(fixed, points2D, points3D, max_px), 1e-9
         )
         if gain <= FOCAL_COST_GAIN:
-            return estimated, None
+            return settled(estimated)
     if fixed is not None:
         return fixed, None
     if estimated is not None:
-        return estimated, None
+        return settled(estimated)
     return None, "implausible focal length" if implausible else "no pose found"
 
 
