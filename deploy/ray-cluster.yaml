@@ -10,9 +10,10 @@
 # as docker-compose.yml does.
 #
 # Every node runs the worker image (deploy/worker.Dockerfile): Ray tasks unpickle
-# pipeline code and call pycolmap. Photos are read by path from the job's scratch
-# directory, so /scratch must be one shared filesystem (NFS or similar) mounted at the
-# same path on the worker hosts and every Ray node.
+# pipeline code and call pycolmap. Ray tasks read a job's photos from the object store by
+# key (contracts/photos.py; deploy/README.md, "No shared filesystem"), so every node needs
+# to reach the S3 server and nothing else in common: /scratch below is each node's own
+# local disk, never a shared filesystem.
 cluster_name: indoornav
 
 provider:
@@ -31,7 +32,7 @@ docker:
   run_options:
     - --shm-size=8g
     - --ulimit nofile=65536:65536
-    - -v /mnt/indoornav-scratch:/scratch
+    - -v /mnt/indoornav-scratch:/scratch  # this node's local disk
     - -e RAY_AUTH_MODE=disabled
     - -e RAY_USAGE_STATS_ENABLED=0
 
