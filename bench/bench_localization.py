@@ -2,6 +2,8 @@
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_localization.py \
         [--scene data/scenes/full-1] [--bundle DIR] [--sizes 75,150,300] [--gallery DIR]
+    RAY_AUTH_MODE=disabled nice .venv/bin/python bench/bench_localization.py --seeds 1-10 \
+        [--noexif-from mapping] [--out bench/results/localization_seeds.json]
 
 - The map: `--bundle` (a map bundle, e.g. the mapping step's build of the scene), else a
   reference map built once from the scene's photos with pycolmap (refmap.py, exhaustive
@@ -15,6 +17,16 @@
 - virtual-gallery's 4 query photos against a map triangulated from its 12 mapping photos'
   true poses (no EXIF: the focal length is estimated).
 Prints tables and writes bench/results/localization.json.
+
+`--seeds`: success per query variant over many rooms nobody tuned on, the `varied` scenes
+(data/scenes/varied-N) and their maps (data/navbench/varied-N/map), both made by
+bench/navigation_scenes.py; only seeds whose map is complete (map_summary.json) are used,
+nothing is rendered or mapped here. Besides the rendered variants, `noexif`: the
+`--noexif-from` positives with their Exif segment cut out (same pixels; the focal length is
+estimated). Per seed and variant: found, found within 0.5 m of the true centre (median
+error), wrong answers (found, further off), false positives (found on a negative), latency
+p50/p95; over the seeds: pooled rate, mean and worst seed's rate. Writes
+bench/results/localization_seeds.json.
 """
 
 from __future__ import annotations
@@ -27,6 +39,7 @@ import statistics
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,6 +48,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.exif import _jpeg_segments  # noqa: E402
 from pipeline.geometry import Pose, rotation_error_deg  # noqa: E402
 from pipeline.localization.index import build_index  # noqa: E402
 from pipeline.localization.localizer import Localizer, LocalizerConfig  # noqa: E402
@@ -223,6 +237,274 @@ def print_table(title: str, res: dict) -> None:
             print(f"  FALSE POSITIVE {row['name']} ({row['inliers']} inliers)")
 
 
+# --seeds: many varied rooms ------------------------------------------------------------
+
+CORRECT_M = 0.5  # a found positive further than this from the true centre is wrong
+
+
+def without_exif(data: bytes) -> bytes:
+    """The JPEG without its Exif APP1 segment (the pixels byte for byte)."""
+    for marker, start, end in _jpeg_segments(data):
+        if marker == 0xE1 and data[start + 4 : start + 10] == b"Exif\x00\x00":
+            return data[:start] + data[end:]
+    return data
+
+
+def noexif_queries(queries: list[dict], variant: str) -> list[dict]:
+    """The positives of `variant` once more without EXIF, as variant `noexif`."""
+    out = []
+    for q in queries:
+        if q["variant"] == variant and q["positive"]:
+            stem, _, ext = q["name"].rpartition(".")
+            out.append(
+                {
+                    **q,
+                    "name": f"{stem}_noexif.{ext}",
+                    "variant": "noexif",
+                    "bytes": without_exif(q["bytes"]),
+                }
+            )
+    return out
+
+
+class Recorder:
+    """The Localizer as evaluate() calls it, keeping each query's last whole answer (its
+    diagnostics: evaluate's rows keep only the reason and the inliers)."""
+
+    def __init__(self, loc: Localizer):
+        self.loc = loc
+        self.answers: dict[str, dict] = {}
+
+    def localize(self, image_bytes: bytes, name: str | None = None) -> dict:
+        a = self.loc.localize(image_bytes, name)
+        self.answers[name or ""] = a
+        return a
+
+
+def variant_stats(rows: list[dict]) -> dict:
+    """Success of one variant's rows (positives or negatives). `rate`: found within
+    CORRECT_M of the true centre for positives, rejected for negatives."""
+    n = len(rows)
+    lat = [x["elapsed_ms"] for x in rows]
+    out: dict = {"n": n, "positive": rows[0]["positive"] if rows else None}
+    if rows and rows[0]["positive"]:
+        found = [x for x in rows if x["found"]]
+        err = [x["pos_err_m"] for x in found]
+        correct = sum(e <= CORRECT_M for e in err)
+        out.update(
+            found=len(found),
+            correct=correct,
+            wrong=len(found) - correct,
+            false_positives=0,
+            found_rate=r(len(found) / n),
+            rate=r(correct / n),
+            pos_err_median_m=r(pct(err, 50), 4),
+        )
+    else:
+        fp = sum(x["found"] for x in rows)
+        out.update(false_positives=fp, wrong=0, rate=r(1 - fp / n) if n else None)
+    # How they were answered: after the direct-matching fallback; the focal length used.
+    diags = [x.get("diagnostics") or {} for x in rows]
+    out["fallback_direct"] = sum("first_pass" in d for d in diags)
+    out["focal_source"] = dict(Counter(d["focal_source"] for d in diags if "focal_source" in d))
+    out["latency_ms"] = {"p50": r(pct(lat, 50), 1), "p95": r(pct(lat, 95), 1)}
+    return out
+
+
+def by_variant(rows: list[dict]) -> dict[str, dict]:
+    order = list(dict.fromkeys(x["variant"] for x in rows))
+    return {v: variant_stats([x for x in rows if x["variant"] == v]) for v in order}
+
+
+def flagged(rows: list[dict]) -> list[dict]:
+    """False positives and wrong answers: what the answer said about them."""
+    out = []
+    for x in rows:
+        wrong = x["positive"] and x["found"] and x["pos_err_m"] > CORRECT_M
+        if x["found"] and (wrong or not x["positive"]):
+            out.append(
+                {
+                    "seed": x.get("seed"),
+                    "name": x["name"],
+                    "variant": x["variant"],
+                    "kind": "wrong answer" if wrong else "false positive",
+                    "pos_err_m": r(x.get("pos_err_m"), 3),
+                    "inliers": x["inliers"],
+                    "diagnostics": x.get("diagnostics"),
+                }
+            )
+    return out
+
+
+def print_seed_table(title: str, variants: dict[str, dict]) -> None:
+    print(f"\n== {title}")
+    print("  variant     found  <=0.5m  wrong   FP   med err m   p50 ms   p95 ms")
+    for v, c in variants.items():
+        lat = c["latency_ms"]
+        if c["positive"]:
+            cols = (
+                f"{c['found']:3d}/{c['n']:<3d} {c['correct']:3d}/{c['n']:<3d} {c['wrong']:4d}    -"
+                f"   {c['pos_err_median_m'] if c['pos_err_median_m'] is not None else '-':>9}"
+            )
+        else:
+            cols = f"      -       -     - {c['false_positives']:2d}/{c['n']:<2d}        -"
+        print(f"  {v:10s} {cols} {lat['p50']:8} {lat['p95']:8}")
+
+
+def seeds_main(args) -> int:
+    """`--seeds`: the localisation over many varied rooms, each on its own map."""
+    import navigation_scenes as scenes  # bench/, on sys.path as this script's folder
+
+    config = LocalizerConfig()
+    load0 = [round(v, 2) for v in os.getloadavg()]
+    t_all = time.perf_counter()
+    per_seed: dict[str, dict] = {}
+    skipped = []
+    pooled_rows: list[dict] = []
+    for seed in scenes.parse_seeds(args.seeds):
+        scene, bundle = scenes.scene_dir(seed), scenes.map_dir(seed)
+        summary = bundle.parent / "map_summary.json"  # written last: the map is complete
+        if not summary.is_file() or not (scene / "ground_truth" / "queries.json").is_file():
+            why = (
+                "no map_summary.json (map not complete)" if not summary.is_file() else "no queries"
+            )
+            print(f"skipping {scene.name}: {why}", flush=True)
+            skipped.append({"seed": seed, "why": why})
+            continue
+        t0 = time.perf_counter()
+        queries = load_queries(scene)
+        if args.noexif_from:
+            queries += noexif_queries(queries, args.noexif_from)
+        with Localizer(bundle, scene.name, config) as loc:
+            load_s = time.perf_counter() - t0
+            rec = Recorder(loc)
+            res = evaluate(rec, queries)
+        rows = res["rows"]
+        for x in rows:
+            x["seed"] = seed
+            diag = rec.answers[x["name"]].get("diagnostics", {})
+            x["diagnostics"] = {k: v for k, v in diag.items() if k != "image"}
+        wall = time.perf_counter() - t0
+        pooled_rows += rows
+        variants = by_variant(rows)
+        per_seed[scene.name] = {
+            "seed": seed,
+            "bundle": str(bundle.relative_to(ROOT)),
+            "map_summary": json.loads(summary.read_text()),
+            "queries": len(rows),
+            "load_s": r(load_s, 2),
+            "wall_s": r(wall, 1),
+            "latency_ms": res["latency_ms"],
+            "variants": variants,
+            "flagged": flagged(rows),
+            "rows": rows,
+        }
+        print_seed_table(
+            f"{scene.name}: {len(rows)} queries in {wall:.0f} s "
+            f"(map {per_seed[scene.name]['map_summary'].get('registered')} photos)",
+            variants,
+        )
+        for x in rows:
+            if x["positive"] and not x["found"]:
+                print(f"  missed {x['name']}: {x['reason']}")
+        for f in per_seed[scene.name]["flagged"]:
+            print(
+                f"  {f['kind'].upper()} {f['name']}: {f['inliers']} inliers, "
+                f"error {f['pos_err_m']} m, {f['diagnostics']}"
+            )
+        sys.stdout.flush()
+    if not per_seed:
+        print("no complete seed: nothing measured", file=sys.stderr)
+        return 1
+
+    overall: dict = {}
+    for v, c in by_variant(pooled_rows).items():
+        rates = {
+            name: s["variants"][v]["rate"] for name, s in per_seed.items() if v in s["variants"]
+        }
+        low = min(rates.values())
+        worst = [k for k, x in rates.items() if x == low]
+        overall[v] = {
+            **c,
+            "mean_rate": r(statistics.mean(rates.values())),
+            "worst_rate": low,
+            # every seed at the lowest rate; "all" in the table when they tie
+            "worst_seeds": worst,
+        }
+    lat = [x["elapsed_ms"] for x in pooled_rows]
+    flags = flagged(pooled_rows)
+    result = {
+        "machine": {
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_at_start": load0,
+            "load_average_at_end": [round(v, 2) for v in os.getloadavg()],
+        },
+        "note": "measured on a 2-core machine shared with other work (rendering and mapping)",
+        "config": {
+            "retrieval": config.retrieval,
+            "matching": config.matching,
+            "top_k": config.top_k,
+            "max_side": config.max_side,
+            "max_features": config.max_features,
+            "workers": config.workers or os.cpu_count(),
+        },
+        "correct_within_m": CORRECT_M,
+        "rate": "positives: found within correct_within_m / all; negatives: rejected / all",
+        "noexif_from": args.noexif_from or None,
+        "seeds_requested": args.seeds,
+        "seeds": [s["seed"] for s in per_seed.values()],
+        "skipped": skipped,
+        "wall_s": r(time.perf_counter() - t_all, 1),
+        "overall": {
+            "variants": overall,
+            "false_positives": sum(c["false_positives"] for c in overall.values()),
+            "wrong_answers": sum(c["wrong"] for c in overall.values()),
+            "latency_ms": {"p50": r(pct(lat, 50), 1), "p95": r(pct(lat, 95), 1)},
+            "flagged": flags,
+        },
+        "per_seed": per_seed,
+    }
+
+    names = ", ".join(per_seed)
+    print(f"\n== over {len(per_seed)} seed(s) ({names}); rate: within {CORRECT_M} m / rejected")
+    print("   (fallback: answered after matching every 3D point, the candidates gave no pose)")
+    print(
+        "  variant      n  pooled   mean  worst (seed)        found  wrong  FP  med err m   p95 ms"
+        "  fallback"
+    )
+    for v, c in overall.items():
+        found = f"{c['found']:3d}/{c['n']:<3d}" if c["positive"] else "      -"
+        err = c.get("pos_err_median_m")
+        ws = "all" if len(c["worst_seeds"]) == len(per_seed) > 1 else ",".join(c["worst_seeds"])
+        print(
+            f"  {v:10s} {c['n']:3d}  {c['rate']:6.3f} {c['mean_rate']:6.3f} "
+            f"{c['worst_rate']:6.3f} ({ws:9s})  {found} {c['wrong']:5d} "
+            f"{c['false_positives']:3d} {err if err is not None else '-':>10} {c['latency_ms']['p95']:8}"
+            f"  {c['fallback_direct']:8d}"
+        )
+    o = result["overall"]
+    print(
+        f"false positives {o['false_positives']}, wrong answers {o['wrong_answers']}; "
+        f"latency ms p50 {o['latency_ms']['p50']} p95 {o['latency_ms']['p95']}; "
+        f"{result['wall_s']} s; load average {load0} -> {result['machine']['load_average_at_end']} "
+        f"on {os.cpu_count()} cores"
+    )
+    for f in flags:
+        print(f"  {f['kind']} {f['seed']}/{f['name']}: {f['inliers']} inliers, {f['pos_err_m']} m")
+    if skipped:
+        notes = [f"varied-{s['seed']} ({s['why']})" for s in skipped]
+        print(f"skipped: {', '.join(notes)}")
+
+    out = Path(args.out or ROOT / "bench/results/localization_seeds.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, out)
+    print(f"\nwrote {out}")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=str(ROOT / "data/scenes/full-1"))
@@ -237,8 +519,25 @@ def main() -> int:
         action="store_true",
         help="without --bundle: a plain pycolmap map instead of the mapping step's",
     )
-    ap.add_argument("--out", default=str(ROOT / "bench/results/localization.json"))
+    ap.add_argument(
+        "--seeds",
+        default=None,
+        help="e.g. 1-10: the varied rooms with a complete map instead of --scene",
+    )
+    ap.add_argument(
+        "--noexif-from",
+        default="mapping",
+        help="with --seeds: the variant whose positives are also run without EXIF ('' none)",
+    )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="default bench/results/localization.json (--seeds: localization_seeds.json)",
+    )
     args = ap.parse_args()
+    if args.seeds:
+        return seeds_main(args)
+    args.out = args.out or str(ROOT / "bench/results/localization.json")
 
     scene = Path(args.scene)
     config = LocalizerConfig()
