@@ -462,7 +462,9 @@ def test_extend_behind_takes_a_wall_cabinet_to_the_wall_and_not_along_it():
     floor = parts[-1]
     parts[-1] = floor[~((floor[:, 0] < x1) & (floor[:, 2] > z0) & (floor[:, 2] < z1))]
     front = np.column_stack([np.full(300, x1), rng.uniform(0.05, h, 300), rng.uniform(z0, z1, 300)])
-    top = np.column_stack([rng.uniform(x1 - 0.1, x1, 100), np.full(100, h), rng.uniform(z0, z1, 100)])
+    top = np.column_stack(
+        [rng.uniform(x1 - 0.1, x1, 100), np.full(100, h), rng.uniform(z0, z1, 100)]
+    )
     pts = np.vstack(parts + [front, top])
     cams = np.array([[x, 1.5, z] for x in (2.0, 4.0, 6.0) for z in (1.0, 3.0, 5.0)])
     lo, hi = np.array([x0, 0.0, z0]), np.array([x1 - 1e-3, h - 1e-3, z1])

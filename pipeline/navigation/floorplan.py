@@ -453,9 +453,9 @@ def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: Floor
         if o.view_dir is None:
             continue
         away = np.asarray(o.view_dir, float)
-        i0, j0, i1, j1 = (
-            np.floor((np.array(o.polygon.bounds) - np.tile(grid.origin, 2)) / c).astype(int)
-        )
+        i0, j0, i1, j1 = np.floor(
+            (np.array(o.polygon.bounds) - np.tile(grid.origin, 2)) / c
+        ).astype(int)
         ii, jj = np.meshgrid(np.arange(max(i0, 0), min(i1 + 1, nx)),
                              np.arange(max(j0, 0), min(j1 + 1, nz)), indexing="ij")  # fmt: skip
         ii, jj = ii.ravel(), jj.ravel()
