@@ -3,7 +3,8 @@
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_localization.py \
         [--scene data/scenes/full-1] [--bundle DIR] [--sizes 75,150,300] [--gallery DIR]
     RAY_AUTH_MODE=disabled nice .venv/bin/python bench/bench_localization.py --seeds 1-10 \
-        [--noexif-from mapping] [--out bench/results/localization_seeds.json]
+        [--synth novel_dark,novel_bright,novel_blur,noexif] [--noexif-from mapping] \
+        [--out bench/results/localization_seeds.json]
 
 - The map: `--bundle` (a map bundle, e.g. the mapping step's build of the scene), else a
   reference map built once from the scene's photos with pycolmap (refmap.py, exhaustive
@@ -21,17 +22,35 @@ Prints tables and writes bench/results/localization.json.
 `--seeds`: success per query variant over many rooms nobody tuned on, the `varied` scenes
 (data/scenes/varied-N) and their maps (data/navbench/varied-N/map), both made by
 bench/navigation_scenes.py; only seeds whose map is complete (map_summary.json) are used,
-nothing is rendered or mapped here. Besides the rendered variants, `noexif`: the
-`--noexif-from` positives with their Exif segment cut out (same pixels; the focal length is
-estimated). Per seed and variant: found, found within 0.5 m of the true centre (median
-error), wrong answers (found, further off), false positives (found on a negative), latency
-p50/p95; over the seeds: pooled rate, mean and worst seed's rate. Writes
+nothing is rendered or mapped here. The rendered variants are single effects; besides them,
+variants synthesized from the positives of a rendered one by image-space changes that leave
+the true pose as it was (`--synth`, a comma list, default all of them; '' none):
+
+- `novel_dark`: the new viewpoints (`novel`) underexposed: linear intensity (sRGB decoded
+  with gamma 2.2) x 0.35, plus mild sensor noise (shot and read noise, in linear light).
+- `novel_bright`: the new viewpoints overexposed: linear intensity x 2.2, highlights clipped.
+- `novel_blur`: the new viewpoints motion-blurred: a 15 px line kernel (in the photo's own
+  pixels, in linear light) in a direction drawn per query.
+- `noexif`: the `--noexif-from` positives (default the mapping ones) with their Exif segment
+  cut out (same pixels; the focal length is estimated).
+
+The `novel_*` photos are encoded again as JPEG with the original's quantization tables and
+chroma subsampling, and keep the original's Exif APP1 segment byte for byte (the focal prior
+and orientation as they were). Randomness (noise, blur direction) is seeded from the variant
+and the query's name, so every run synthesizes the same bytes. These are the issue's hard
+case: darker/brighter or blurred photos from new angles together.
+
+Per seed and variant: found, found within 0.5 m of the true centre (median error), wrong
+answers (found, further off), false positives (found on a negative), latency p50/p95; over
+the seeds: pooled rate, mean and worst seed's rate. Writes
 bench/results/localization_seeds.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import io
 import json
 import os
 import platform
@@ -40,6 +59,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -250,20 +270,154 @@ def without_exif(data: bytes) -> bytes:
     return data
 
 
-def noexif_queries(queries: list[dict], variant: str) -> list[dict]:
-    """The positives of `variant` once more without EXIF, as variant `noexif`."""
+def exif_segment(data: bytes) -> bytes:
+    """The JPEG's Exif APP1 segment (marker and length included), b"" without one."""
+    for marker, start, end in _jpeg_segments(data):
+        if marker == 0xE1 and data[start + 4 : start + 10] == b"Exif\x00\x00":
+            return data[start:end]
+    return b""
+
+
+def with_exif_segment(data: bytes, app1: bytes) -> bytes:
+    """The JPEG `data` with `app1` (a whole Exif APP1 segment) in place of its own, after
+    SOI and a JFIF APP0 as readers expect."""
+    data = without_exif(data)
+    if not app1:
+        return data
+    segs = _jpeg_segments(data)
+    at = segs[0][2] if segs and segs[0][0] == 0xE0 else 2
+    return data[:at] + app1 + data[at:]
+
+
+# Synthesized exposure and blur (the `novel_*` variants).
+GAMMA = 2.2  # sRGB <-> linear light, near enough
+DARK_GAIN = 0.35  # about -1.5 EV
+DARK_SHOT = 1e-3  # shot-noise variance per unit of linear intensity
+DARK_READ = 2e-3  # read-noise standard deviation, linear
+BRIGHT_GAIN = 2.2  # about +1.1 EV; what passes 1.0 clips
+BLUR_PX = 15  # motion-blur line length in the photo's pixels
+
+
+def re_encoded(data: bytes, change: Callable[[np.ndarray], np.ndarray]) -> bytes:
+    """The JPEG with `change` applied to its pixels in linear light (float HxWx3 in [0, 1],
+    stored orientation), encoded again with the original's quantization tables and chroma
+    subsampling and the original's Exif APP1 segment."""
+    from PIL import Image, JpegImagePlugin
+
+    with Image.open(io.BytesIO(data)) as im:
+        qtables, sampling = im.quantization, JpegImagePlugin.get_sampling(im)
+        rgb = np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0
+    lin = np.clip(change(rgb**GAMMA), 0.0, 1.0)
+    pixels = np.round(255.0 * lin ** (1.0 / GAMMA)).astype(np.uint8)
+    out = io.BytesIO()
+    kw = {"subsampling": sampling} if sampling >= 0 else {}
+    Image.fromarray(pixels, "RGB").save(out, "JPEG", qtables=qtables, **kw)
+    return with_exif_segment(out.getvalue(), exif_segment(data))
+
+
+def darker(data: bytes, rng: np.random.Generator) -> bytes:
+    """Underexposed by DARK_GAIN, with shot and read noise."""
+
+    def change(lin: np.ndarray) -> np.ndarray:
+        lin = lin * DARK_GAIN
+        sd = np.sqrt(DARK_SHOT * lin + DARK_READ**2)
+        return lin + sd * rng.standard_normal(lin.shape, dtype=np.float32)
+
+    return re_encoded(data, change)
+
+
+def brighter(data: bytes, rng: np.random.Generator) -> bytes:
+    """Overexposed by BRIGHT_GAIN, the highlights clipped (re_encoded clips at 1)."""
+    return re_encoded(data, lambda lin: lin * BRIGHT_GAIN)
+
+
+def motion_blurred(data: bytes, rng: np.random.Generator) -> bytes:
+    """Blurred along a BLUR_PX line (anti-aliased) at an angle drawn from `rng`."""
+    import cv2
+
+    theta = rng.uniform(0.0, np.pi)
+    size = BLUR_PX + 2 if BLUR_PX % 2 else BLUR_PX + 1  # odd, the line fits
+    c, half = size // 2, (BLUR_PX - 1) / 2
+    dx, dy = half * np.cos(theta), half * np.sin(theta)
+    sub = 16  # cv2.line's fractional bits: 4
+    kernel = np.zeros((size, size), np.float32)
+    p0 = (round((c - dx) * sub), round((c - dy) * sub))
+    p1 = (round((c + dx) * sub), round((c + dy) * sub))
+    cv2.line(kernel, p0, p1, 1.0, 1, cv2.LINE_AA, shift=4)
+    kernel /= kernel.sum()
+    return re_encoded(
+        data, lambda lin: cv2.filter2D(lin, -1, kernel, borderType=cv2.BORDER_REFLECT)
+    )
+
+
+def derived_queries(
+    queries: list[dict],
+    base: str,
+    variant: str,
+    transform: Callable[[bytes, np.random.Generator], bytes],
+) -> list[dict]:
+    """The positives of `base` once more, their bytes through `transform`, as `variant`
+    (the same true pose). Named <stem>_<variant without "<base>_">.<ext>; `transform`'s
+    generator is seeded from the variant and the query's name."""
     out = []
+    suffix = variant.removeprefix(f"{base}_")
     for q in queries:
-        if q["variant"] == variant and q["positive"]:
+        if q["variant"] == base and q["positive"]:
+            seed = hashlib.sha256(f"{variant}/{q['name']}".encode()).digest()
+            rng = np.random.default_rng(int.from_bytes(seed[:8], "big"))
             stem, _, ext = q["name"].rpartition(".")
             out.append(
                 {
                     **q,
-                    "name": f"{stem}_noexif.{ext}",
-                    "variant": "noexif",
-                    "bytes": without_exif(q["bytes"]),
+                    "name": f"{stem}_{suffix}.{ext}",
+                    "variant": variant,
+                    "derived_from": q["name"],
+                    "bytes": transform(q["bytes"], rng),
                 }
             )
+    return out
+
+
+# variant -> (base variant, transform, what it is); noexif's base is --noexif-from.
+SYNTH: dict[str, tuple[str | None, Callable[[bytes, np.random.Generator], bytes], str]] = {
+    "novel_dark": (
+        "novel",
+        darker,
+        f"linear intensity x {DARK_GAIN} (gamma {GAMMA}), shot noise variance "
+        f"{DARK_SHOT} x intensity, read noise sd {DARK_READ}; JPEG, original Exif",
+    ),
+    "novel_bright": (
+        "novel",
+        brighter,
+        f"linear intensity x {BRIGHT_GAIN} (gamma {GAMMA}), clipped; JPEG, original Exif",
+    ),
+    "novel_blur": (
+        "novel",
+        motion_blurred,
+        f"motion blur, {BLUR_PX} px line kernel in linear light, direction seeded per "
+        "query; JPEG, original Exif",
+    ),
+    "noexif": (None, lambda data, rng: without_exif(data), "Exif APP1 segment cut out"),
+}
+
+
+def synth_spec(args) -> dict[str, str]:
+    """The selected synthesized variants: name -> base variant."""
+    names = [v.strip() for v in args.synth.split(",") if v.strip()]
+    if args.synth.strip() == "all":
+        names = list(SYNTH)
+    unknown = [v for v in names if v not in SYNTH]
+    if unknown:
+        raise SystemExit(f"--synth: unknown {unknown}; known: {', '.join(SYNTH)}")
+    if not args.noexif_from and "noexif" in names:
+        names.remove("noexif")  # --noexif-from '': none, as before --synth
+    return {v: SYNTH[v][0] or args.noexif_from for v in names}
+
+
+def synthesized(queries: list[dict], spec: dict[str, str]) -> list[dict]:
+    out = []
+    for variant, base in spec.items():
+        out += derived_queries(queries, base, variant, SYNTH[variant][1])
     return out
 
 
@@ -338,7 +492,7 @@ def flagged(rows: list[dict]) -> list[dict]:
 
 def print_seed_table(title: str, variants: dict[str, dict]) -> None:
     print(f"\n== {title}")
-    print("  variant     found  <=0.5m  wrong   FP   med err m   p50 ms   p95 ms")
+    print("  variant       found  <=0.5m  wrong   FP   med err m   p50 ms   p95 ms")
     for v, c in variants.items():
         lat = c["latency_ms"]
         if c["positive"]:
@@ -348,7 +502,7 @@ def print_seed_table(title: str, variants: dict[str, dict]) -> None:
             )
         else:
             cols = f"      -       -     - {c['false_positives']:2d}/{c['n']:<2d}        -"
-        print(f"  {v:10s} {cols} {lat['p50']:8} {lat['p95']:8}")
+        print(f"  {v:12s} {cols} {lat['p50']:8} {lat['p95']:8}")
 
 
 def seeds_main(args) -> int:
@@ -356,6 +510,7 @@ def seeds_main(args) -> int:
     import navigation_scenes as scenes  # bench/, on sys.path as this script's folder
 
     config = LocalizerConfig()
+    spec = synth_spec(args)
     load0 = [round(v, 2) for v in os.getloadavg()]
     t_all = time.perf_counter()
     per_seed: dict[str, dict] = {}
@@ -373,8 +528,7 @@ def seeds_main(args) -> int:
             continue
         t0 = time.perf_counter()
         queries = load_queries(scene)
-        if args.noexif_from:
-            queries += noexif_queries(queries, args.noexif_from)
+        queries += synthesized(queries, spec)
         with Localizer(bundle, scene.name, config) as loc:
             load_s = time.perf_counter() - t0
             rec = Recorder(loc)
@@ -451,7 +605,8 @@ def seeds_main(args) -> int:
         },
         "correct_within_m": CORRECT_M,
         "rate": "positives: found within correct_within_m / all; negatives: rejected / all",
-        "noexif_from": args.noexif_from or None,
+        "noexif_from": spec.get("noexif"),
+        "synthesized": {v: {"from": b, "how": SYNTH[v][2]} for v, b in spec.items()},
         "seeds_requested": args.seeds,
         "seeds": [s["seed"] for s in per_seed.values()],
         "skipped": skipped,
@@ -470,7 +625,7 @@ def seeds_main(args) -> int:
     print(f"\n== over {len(per_seed)} seed(s) ({names}); rate: within {CORRECT_M} m / rejected")
     print("   (fallback: answered after matching every 3D point, the candidates gave no pose)")
     print(
-        "  variant      n  pooled   mean  worst (seed)        found  wrong  FP  med err m   p95 ms"
+        "  variant        n  pooled   mean  worst (seed)        found  wrong  FP  med err m   p95 ms"
         "  fallback"
     )
     for v, c in overall.items():
@@ -478,7 +633,7 @@ def seeds_main(args) -> int:
         err = c.get("pos_err_median_m")
         ws = "all" if len(c["worst_seeds"]) == len(per_seed) > 1 else ",".join(c["worst_seeds"])
         print(
-            f"  {v:10s} {c['n']:3d}  {c['rate']:6.3f} {c['mean_rate']:6.3f} "
+            f"  {v:12s} {c['n']:3d}  {c['rate']:6.3f} {c['mean_rate']:6.3f} "
             f"{c['worst_rate']:6.3f} ({ws:9s})  {found} {c['wrong']:5d} "
             f"{c['false_positives']:3d} {err if err is not None else '-':>10} {c['latency_ms']['p95']:8}"
             f"  {c['fallback_direct']:8d}"
@@ -528,6 +683,12 @@ def main() -> int:
         "--noexif-from",
         default="mapping",
         help="with --seeds: the variant whose positives are also run without EXIF ('' none)",
+    )
+    ap.add_argument(
+        "--synth",
+        default="all",
+        help="with --seeds: synthesized variants, a comma list of "
+        f"{','.join(SYNTH)} ('all', the default; '' none)",
     )
     ap.add_argument(
         "--out",
