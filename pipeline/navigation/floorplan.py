@@ -158,10 +158,11 @@ class FloorplanParams:
     # behind it, the room's edge, or the first `behind_gap_cells` + 1 cells in a row that
     # a lower ray crossed. A cabinet whose top and front were seen reaches the wall behind
     # it this way; the 0.4 m of `thin_depth_m` is then the least depth of a thin face.
-    # 0: off.
+    # What it takes is opened by `behind_open_m` (0 keeps lanes of any width). 0: off.
     behind_max_m: float = 1.5
     behind_drop_m: float = 0.2
     behind_gap_cells: int = 1
+    behind_open_m: float = 0.1
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
@@ -484,6 +485,19 @@ def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: Floor
         cells = np.unique(np.vstack(took), axis=0)
         mask = np.zeros((nx, nz), bool)
         mask[cells[:, 0], cells[:, 1]] = True
+        if p.behind_open_m > 0:
+            # What a front hides is a solid as wide as the front: a lane of hidden cells
+            # narrower than twice behind_open_m (a gap in the rays' coverage behind one
+            # corner) is no part of it. Opened with the obstacle's own cells, kept where new.
+            from scipy import ndimage as ndi
+
+            own_mask = np.zeros((nx, nz), bool)
+            own_mask[ii[own], jj[own]] = True
+            opened = ndi.binary_opening(own_mask | mask, structure=np.ones((3, 3), bool),
+                                        iterations=int(round(p.behind_open_m / c)))  # fmt: skip
+            mask &= opened
+            if not mask.any():
+                continue
         grown = mask_to_polygon(mask, grid.origin, c).buffer(c / 2, join_style="mitre")
         poly = _as_polygon(
             shapely.union_all([o.polygon, grown]).buffer(c, join_style="mitre")
