@@ -257,6 +257,15 @@ def print_table(title: str, res: dict) -> None:
             print(f"  FALSE POSITIVE {row['name']} ({row['inliers']} inliers)")
 
 
+def write_result(result: dict, out: Path) -> None:
+    """The results as JSON at `out`, replaced whole (never half written)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(result, indent=1))
+    os.replace(tmp, out)
+    print(f"\nwrote {out}")
+
+
 # --seeds: many varied rooms ------------------------------------------------------------
 
 CORRECT_M = 0.5  # a found positive further than this from the true centre is wrong
@@ -651,12 +660,7 @@ def seeds_main(args) -> int:
         notes = [f"varied-{s['seed']} ({s['why']})" for s in skipped]
         print(f"skipped: {', '.join(notes)}")
 
-    out = Path(args.out or ROOT / "bench/results/localization_seeds.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out)
-    print(f"\nwrote {out}")
+    write_result(result, Path(args.out or ROOT / "bench/results/localization_seeds.json"))
     return 0
 
 
@@ -809,12 +813,7 @@ def main() -> int:
         result["virtual_gallery"] = g
 
     result["machine"]["load_average_at_end"] = [round(v, 2) for v in os.getloadavg()]
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, out)
-    print(f"\nwrote {out}")
+    write_result(result, Path(args.out))
     return 0
 
 

@@ -125,17 +125,24 @@ def test_pose_without_exif_estimates_another_phones_focal_length():
     assert np.linalg.norm(res.pose.center - truth.center) < 0.05
 
 
-def test_flat_wall_without_exif_keeps_the_map_camera():
-    """Facing a flat wall, focal length and distance trade off: a free focal length fits
-    about as well anywhere along that valley, so the map's camera (the same phone) stands
-    unless the estimate explains the points clearly better."""
-    rng = np.random.default_rng(4)
+def _flat_wall_points(f: float, seed: int):
+    """(uv, world points, pose): 300 points of a wall 4 m ahead, seen by a camera of focal
+    length `f` (px) at 800 x 600 with 0.5 px noise."""
+    rng = np.random.default_rng(seed)
     pose = look_pose([2.0, 1.5, 1.0], heading=30.0, pitch=0.0)
-    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 628.0, 800, 600)
+    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", f, 800, 600)
     pts_cam = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300),
                                np.full(300, 4.0) + rng.normal(0, 0.01, 300)])  # fmt: skip
     xyz = (pts_cam - pose.t) @ pose.R
     uv = np.array([cam.img_from_cam(p) for p in pts_cam])[:, :2] + rng.normal(0, 0.5, (300, 2))
+    return uv, xyz, pose
+
+
+def test_flat_wall_without_exif_keeps_the_map_camera():
+    """Facing a flat wall, focal length and distance trade off: a free focal length fits
+    about as well anywhere along that valley, so the map's camera (the same phone) stands
+    unless the estimate explains the points clearly better."""
+    uv, xyz, pose = _flat_wall_points(628.0, seed=4)
     map_cams = [{"model": "SIMPLE_RADIAL", "width": 800, "height": 600,
                  "params": [628.0, 400.0, 300.0, 0.0]}]  # fmt: skip
     hyps = camera_hypotheses(FocalPrior(None, "none"), 800, 600, map_cams)
@@ -148,13 +155,7 @@ def test_flat_wall_without_exif_or_map_camera_is_not_found():
     """With only a free focal length, a flat wall fixes the ratio of focal length to
     distance and not each: the pose is not well determined, and the answer says so rather
     than standing somewhere along that valley."""
-    rng = np.random.default_rng(5)
-    pose = look_pose([2.0, 1.5, 1.0], heading=30.0, pitch=0.0)
-    cam = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", 450.0, 800, 600)
-    pts_cam = np.column_stack([rng.uniform(-2, 2, 300), rng.uniform(-1.5, 1.5, 300),
-                               np.full(300, 4.0) + rng.normal(0, 0.01, 300)])  # fmt: skip
-    xyz = (pts_cam - pose.t) @ pose.R
-    uv = np.array([cam.img_from_cam(p) for p in pts_cam])[:, :2] + rng.normal(0, 0.5, (300, 2))
+    uv, xyz, _ = _flat_wall_points(450.0, seed=5)
     hyps = camera_hypotheses(FocalPrior(None, "none"), 800, 600, [])  # no map camera fits
     res, why = best_pose(uv, xyz, hyps, PoseOptions(), 1.0, 800, 600)
     assert res is None and why.startswith("pose not well determined"), why
