@@ -440,11 +440,12 @@ def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: Floor
     `behind_drop_m` above the floor; the march ends at the room's edge, at `behind_max_m`,
     or after more than `behind_gap_cells` cells in a row crossed lower. Heights are above
     the floor. Returns how many obstacles grew."""
+    from scipy import ndimage as ndi
+
     op = grid.params
     c = op.cell_m
     nx, nz, nb = grid.shape
-    crossed = grid.passes > 0
-    lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb) * op.band_m
+    lowest = grid.lowest_crossing_m()
     gx, gz = grid.centres()
     X, Z = np.meshgrid(gx, gz, indexing="ij")
     inside = shapely.contains_xy(room, X, Z)
@@ -489,8 +490,6 @@ def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: Floor
             # What a front hides is a solid as wide as the front: a lane of hidden cells
             # narrower than twice behind_open_m (a gap in the rays' coverage behind one
             # corner) is no part of it. Opened with the obstacle's own cells, kept where new.
-            from scipy import ndimage as ndi
-
             own_mask = np.zeros((nx, nz), bool)
             own_mask[ii[own], jj[own]] = True
             opened = ndi.binary_opening(own_mask | mask, structure=np.ones((3, 3), bool),
@@ -926,8 +925,7 @@ def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> lis
     op = grid.params
     c = op.cell_m
     nx, nz, nb = grid.shape
-    crossed = grid.passes > 0
-    lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb) * op.band_m
+    lowest = grid.lowest_crossing_m()
     # Support: points in voxels the rays did not carve (a stray in the open is crossed).
     kept_hits = np.where(grid.occupied(), grid.hits, 0)
     cum_hits = np.concatenate([np.zeros((nx, nz, 1), np.int64), np.cumsum(kept_hits, axis=2)], 2)

@@ -75,6 +75,14 @@ class OccupancyGrid:
         k = self.band_of(height_m)
         return self.passes[:, :, :k].sum(axis=2) >= min_passes
 
+    def lowest_crossing_m(self) -> np.ndarray:
+        """(nx, nz): the bottom of the lowest band a ray crossed in each plan cell, above
+        the floor; the top of the grid where none did."""
+        crossed = self.passes > 0
+        nb = self.shape[2]
+        lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb)
+        return self.params.min_height_m + lowest * self.params.band_m
+
     def cell_of(self, xz: np.ndarray) -> np.ndarray:
         """(N, 2) integer cell indices of plan points (may lie outside the grid)."""
         return np.floor((np.asarray(xz, float) - self.origin) / self.params.cell_m).astype(np.int64)
