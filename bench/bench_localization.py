@@ -5,6 +5,9 @@
     RAY_AUTH_MODE=disabled nice .venv/bin/python bench/bench_localization.py --seeds 1-10 \
         [--synth novel_dark,novel_bright,novel_blur,noexif] [--noexif-from mapping] \
         [--out bench/results/localization_seeds.json]
+    RAY_AUTH_MODE=disabled nice .venv/bin/python bench/bench_localization.py --datasets \
+        [--sets tum-fr3-office,virtual-gallery,strecha-fountain-p11] \
+        [--out bench/results/localization_datasets.json]
 
 - The map: `--bundle` (a map bundle, e.g. the mapping step's build of the scene), else a
   reference map built once from the scene's photos with pycolmap (refmap.py, exhaustive
@@ -44,6 +47,18 @@ Per seed and variant: found, found within 0.5 m of the true centre (median error
 answers (found, further off), false positives (found on a negative), latency p50/p95; over
 the seeds: pooled rate, mean and worst seed's rate. Writes
 bench/results/localization_seeds.json.
+
+`--datasets`: the real photo sets in ../shared/datasets (each skipped when absent):
+tum-fr3-office (17 PNG, its published PINHOLE intrinsics, no ground truth), virtual-gallery
+(the 12 mapping photos, true centres as bench/bench_mapping.py reads them) and
+strecha-fountain-p11 (11 JPEG 3072x2048, measured cameras in gt_dense_cameras). Per set: the
+full map of all photos (registered, fragments), then leave-one-out: for each registered
+photo a map of all the others, a Localizer on it, the left-out photo localised; a found
+centre goes into the reference frame (the ground truth, else the full map) by the
+similarity fitted on the camera centres both share, and its error is the distance to the
+reference centre, also divided by the scene size (SCENE_SIZE); the rotation error after
+the rotation fitted on the shared cameras' rotations (rotation_alignment). A photo not localised is a row with found false and the reason. Writes
+bench/results/localization_datasets.json.
 """
 
 from __future__ import annotations
@@ -54,13 +69,15 @@ import io
 import json
 import os
 import platform
+import shutil
 import statistics
 import sys
+import tempfile
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +85,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline import mapbundle, parallel  # noqa: E402
 from pipeline.exif import _jpeg_segments  # noqa: E402
 from pipeline.geometry import Pose, rotation_error_deg  # noqa: E402
 from pipeline.localization.index import build_index  # noqa: E402
 from pipeline.localization.localizer import Localizer, LocalizerConfig  # noqa: E402
 from pipeline.localization.refmap import build_reference_map, read_gcp_csv  # noqa: E402
+from pipeline.mapping import BuildOptions, build_map  # noqa: E402
+from pipeline.mapping.database import CameraSpec  # noqa: E402
+from pipeline.mapping.georef import camera_centres, umeyama  # noqa: E402
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -183,9 +204,6 @@ def mapping_bundle(scene: Path) -> Path:
     once and kept in data/refmaps/<scene>-build."""
     out = ROOT / "data" / "refmaps" / f"{scene.name}-build"
     if not (out / "manifest.json").exists():
-        from pipeline import parallel
-        from pipeline.mapping import build_map
-
         info = parallel.init()
         try:
             t0 = time.perf_counter()
@@ -664,6 +682,399 @@ def seeds_main(args) -> int:
     return 0
 
 
+# --datasets: leave-one-out on the real photo sets --------------------------------------
+
+DATASETS = ROOT.parent / "shared" / "datasets"
+TUM_PINHOLE = (535.4, 539.2, 320.1, 247.6)  # fr3's published intrinsics (datasets README)
+SCENE_SIZE = (
+    "diagonal of the box from the 5th to the 95th percentile, per axis, of the full map's "
+    "3D points in the reference frame"
+)
+SCENE_SIZE_WHY = (
+    "it measures the photographed space itself (what one would call the size of the room), "
+    "not how far the camera walked, and the percentiles drop stray far points"
+)
+
+
+@dataclass
+class RealSet:
+    name: str
+    photos: Path  # the set's photos under their map names (links), nothing else
+    options: BuildOptions
+    camera: str  # how the intrinsics were given
+    # true camera centres and cam_from_world rotations; None: the full map is the reference
+    centres: dict[str, np.ndarray] | None = None
+    rotations: dict[str, np.ndarray] | None = None
+    truth: str = ""
+
+
+def link_photos(paths: list[tuple[str, Path]], d: Path) -> Path:
+    """A folder of links named `name` -> photo `path`, made afresh."""
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir(parents=True)
+    for name, p in paths:
+        os.symlink(p.resolve(), d / name)
+    return d
+
+
+def strecha_camera(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(cam_from_world rotation, centre) of a Strecha .camera file: K (3 rows), radial
+    distortion (1), R camera-to-world (3), C the centre in metres (1), width height (1)."""
+    rows = [[float(v) for v in ln.split()] for ln in path.read_text().splitlines() if ln.strip()]
+    if len(rows) != 9 or any(len(x) != 3 for x in rows[:8]):
+        raise ValueError(f"{path}: not a Strecha camera file (K, distortion, R, C, size)")
+    cam_to_world = np.array(rows[4:7])
+    if not np.allclose(cam_to_world @ cam_to_world.T, np.eye(3), atol=1e-4):
+        raise ValueError(f"{path}: R is not a rotation")
+    return cam_to_world.T, np.array(rows[7])
+
+
+def real_sets(work: Path, only: set[str] | None) -> tuple[list[RealSet], list[dict]]:
+    """The sets of DATASETS that are present (and in `only`), and the skipped ones."""
+    from bench_mapping import gallery_photos  # bench/, on sys.path as this script's folder
+
+    from pipeline.localization.kapture import Y_UP, mapping_views
+
+    sets, skipped = [], []
+
+    def absent(name: str, folder: Path) -> bool:
+        if only is not None and name not in only:
+            return True
+        if not folder.is_dir():
+            print(f"skipping {name}: {folder} absent", flush=True)
+            skipped.append({"set": name, "why": f"{folder} absent"})
+            return True
+        return False
+
+    tum = DATASETS / "tum-fr3-office" / "rgb"
+    if not absent("tum-fr3-office", tum):
+        photos = [(p.name, p) for p in sorted(tum.iterdir()) if p.suffix == ".png"]
+        sets.append(
+            RealSet(
+                "tum-fr3-office",
+                link_photos(photos, work / "tum-fr3-office" / "photos"),
+                replace(BuildOptions(), camera=CameraSpec("PINHOLE", TUM_PINHOLE)),
+                f"PINHOLE {TUM_PINHOLE} (published)",
+            )
+        )
+    gal = DATASETS / "virtual-gallery"
+    if not absent("virtual-gallery", gal):
+        d, centres = gallery_photos(work)  # the mapping benchmark's names and true centres
+        rotations = {}
+        for v in mapping_views(gal):  # the same poses, turned to +Y up: turn them back
+            name = v.name.replace("/", "_")
+            if not np.allclose(Y_UP @ v.pose.center, centres[name], atol=1e-6):
+                raise SystemExit(f"virtual-gallery: {name}: the two readings of the truth differ")
+            rotations[name] = v.pose.R @ Y_UP
+        sets.append(
+            RealSet(
+                "virtual-gallery",
+                d,
+                BuildOptions(),
+                "none (rendered JPEG, no EXIF: estimated)",
+                centres,
+                rotations,
+                "kapture mapping trajectories and rigs (metres, the set's own frame, +Y down)",
+            )
+        )
+    fountain = DATASETS / "strecha-fountain-p11"
+    if not absent("strecha-fountain-p11", fountain):
+        photos = [(p.name, p) for p in sorted((fountain / "images").glob("*.jpg"))]
+        cams = {n: strecha_camera(fountain / "gt_dense_cameras" / f"{n}.camera") for n, _ in photos}
+        sets.append(
+            RealSet(
+                "strecha-fountain-p11",
+                link_photos(photos, work / "strecha-fountain-p11" / "photos"),
+                BuildOptions(),
+                "none (no EXIF: estimated)",
+                {n: c for n, (_, c) in cams.items()},
+                {n: R for n, (R, _) in cams.items()},
+                "gt_dense_cameras (measured, metres)",
+            )
+        )
+    return sets, skipped
+
+
+def map_poses(bundle: str | os.PathLike):
+    """(reconstruction, centres, cam_from_world rotations) of a bundle's map."""
+    rec = mapbundle.load(bundle).reconstruction()
+    rots = {
+        rec.image(i).name: np.asarray(rec.image(i).cam_from_world().rotation.matrix())
+        for i in rec.reg_image_ids()
+    }
+    return rec, camera_centres(rec), rots
+
+
+def rotation_alignment(
+    rots: dict[str, np.ndarray], ref: dict[str, np.ndarray], names: list[str]
+) -> np.ndarray:
+    """M with ref[n] ~ rots[n] @ M over `names` (cam_from_world rotations): the rotation
+    nearest the mean of rots[n]^T ref[n]. Centres nearly on one line or plane (a rig driven
+    straight) fix the tilt about that line poorly; the cameras' rotations fix it well."""
+    U, _, Vt = np.linalg.svd(sum(rots[n].T @ ref[n] for n in names))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def scene_size(points: np.ndarray) -> float:
+    lo, hi = np.percentile(points, [5, 95], axis=0)
+    return float(np.linalg.norm(hi - lo))
+
+
+def max_spread(centres: list[np.ndarray]) -> float:
+    c = np.asarray(centres)
+    return float(np.max(np.linalg.norm(c[:, None] - c[None], axis=2))) if len(c) > 1 else 0.0
+
+
+def leave_one_out(
+    rs: RealSet,
+    name: str,
+    ref_c: dict[str, np.ndarray],
+    ref_r: dict[str, np.ndarray],
+    size: float,
+    work: Path,
+    config: LocalizerConfig,
+) -> dict:
+    """Map the set without `name`, localise `name` against it, and put the answer in the
+    reference frame by the similarity fitted on the camera centres both maps share."""
+    others = [(p.name, p) for p in sorted(rs.photos.iterdir()) if p.name != name]
+    d = link_photos(others, work / rs.name / "loo-photos")
+    out = work / rs.name / "loo-map"
+    shutil.rmtree(out, ignore_errors=True)
+    row: dict = {"name": name, "found": False}
+    t0 = time.perf_counter()
+    try:
+        s = build_map(d, out, options=rs.options)
+    except ValueError as exc:  # BuildError, GCPError
+        row["reason"] = f"no map of the other photos: {exc}"
+        return row
+    row["map"] = {
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "fragments": s.fragments,
+        "build_s": r(time.perf_counter() - t0, 1),
+    }
+    _, centres, rots = map_poses(out)
+    shared = [n for n in sorted(centres) if n in ref_c]
+    T = M = None
+    if len(shared) >= 3:
+        src = np.array([centres[n] for n in shared])
+        dst = np.array([ref_c[n] for n in shared])
+        T = umeyama(src, dst)
+        res = np.linalg.norm(T.apply(src) - dst, axis=1)
+        M = rotation_alignment(rots, ref_r, [n for n in shared if n in ref_r])
+        row["alignment"] = {
+            "cameras": len(shared),
+            "residual_median": r(np.median(res), 5),
+            "residual_max": r(res.max(), 5),
+            "rotation_vs_centres_deg": r(rotation_error_deg(T.R.T, M)),
+        }
+    with Localizer(out, f"loo-{name}", config) as loc:
+        if shared:  # warm the workers with a photo of the map (untimed): a frame check too
+            w = shared[0]
+            a = loc.localize((rs.photos / w).read_bytes(), w)
+            if a["found"] and T is not None:
+                c = T.apply(Pose.from_json(a["cam_from_world"]).center)
+                row["warmup"] = {"name": w, "error": r(np.linalg.norm(c - ref_c[w]), 5)}
+        try:
+            a = loc.localize((rs.photos / name).read_bytes(), name)
+        except ValueError as exc:  # BadImage
+            row["reason"] = f"not a readable photo: {exc}"
+            return row
+    diag = a.get("diagnostics") or {}
+    row.update(
+        found=a["found"],
+        reason=a.get("reason"),
+        inliers=a.get("inliers"),
+        elapsed_ms=a["elapsed_ms"],
+        focal_source=diag.get("focal_source"),
+        focal_px=diag.get("focal_px"),
+    )
+    if not a["found"]:
+        return row
+    if T is None:
+        row["no_error"] = f"only {len(shared)} cameras shared with the reference: no alignment"
+        return row
+    est = Pose.from_json(a["cam_from_world"])
+    err = float(np.linalg.norm(T.apply(est.center) - ref_c[name]))
+    # the rotation through the shared cameras' rotations (M), not the similarity's R
+    row.update(
+        pos_err=r(err, 5),
+        rel_err=r(err / size, 6),
+        rot_err_deg=r(rotation_error_deg(est.R @ M, ref_r[name])),
+    )
+    return row
+
+
+def real_set(rs: RealSet, work: Path, config: LocalizerConfig) -> dict:
+    """Registration of the full map, then leave-one-out over its registered photos."""
+    full = work / rs.name / "full-map"
+    shutil.rmtree(full, ignore_errors=True)
+    names = sorted(p.name for p in rs.photos.iterdir())
+    t0 = time.perf_counter()
+    s = build_map(rs.photos, full, options=rs.options)
+    out: dict = {
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "fragments": s.fragments,
+        "points": s.points,
+        "metric": s.metric,
+        "build_s": r(time.perf_counter() - t0, 1),
+        "failures": s.failures,
+        "camera": rs.camera,
+    }
+    rec, centres, rots = map_poses(full)
+    out["unregistered"] = [n for n in names if n not in centres]
+    points = np.array([p.xyz for p in rec.points3D.values()])
+    if rs.centres is None:
+        ref_c, ref_r = centres, rots
+        out["reference"] = "the full map (no ground truth): its camera centres and rotations"
+        out["unit"] = "m" if s.metric else "map unit"  # not metric: scaled by a camera height
+    else:
+        ref_c, ref_r = rs.centres, rs.rotations or {}
+        out["reference"] = f"ground truth: {rs.truth}"
+        out["unit"] = "m"
+        shared = [n for n in sorted(centres) if n in ref_c]
+        T = umeyama([centres[n] for n in shared], [ref_c[n] for n in shared])
+        src = np.array([centres[n] for n in shared])
+        e = np.linalg.norm(T.apply(src) - [ref_c[n] for n in shared], axis=1)
+        M = rotation_alignment(rots, ref_r, shared)
+        re = [rotation_error_deg(rots[n] @ M, ref_r[n]) for n in shared]
+        out["full_map_error"] = {
+            "n": len(e),
+            "centre_median": r(np.median(e), 5),
+            "centre_max": r(e.max(), 5),
+            "rot_median_deg": r(np.median(re)),
+            "rot_max_deg": r(max(re)),
+        }
+        points = T.apply(points)
+    size = scene_size(points)
+    out["scene_size"] = r(size, 4)
+    out["camera_spread"] = r(max_spread([ref_c[n] for n in names if n in ref_c]), 4)
+    print(
+        f"{rs.name}: {s.photos_registered}/{s.photos_given} registered, {s.fragments} "
+        f"fragment(s), scene size {size:.3f} {out['unit']}",
+        flush=True,
+    )
+    rows = []
+    for name in [n for n in names if n in centres]:
+        row = leave_one_out(rs, name, ref_c, ref_r, size, work, config)
+        rows.append(row)
+        print(
+            f"  {name}: found {row['found']} {row.get('reason') or ''}"
+            f" err {row.get('pos_err')} ({row.get('rel_err')} of the scene)"
+            f" {row.get('rot_err_deg')} deg {row.get('elapsed_ms')} ms {row.get('no_error') or ''}",
+            flush=True,
+        )
+    err = [x["pos_err"] for x in rows if "pos_err" in x]
+    rel = [x["rel_err"] for x in rows if "rel_err" in x]
+    rot = [x["rot_err_deg"] for x in rows if "rot_err_deg" in x]
+    lat = [x["elapsed_ms"] for x in rows if "elapsed_ms" in x]
+    out["loo"] = {
+        "total": len(rows),
+        "found": sum(x["found"] for x in rows),
+        "with_error": len(err),
+        "pos_err": {"median": r(pct(err, 50), 5), "max": r(max(err, default=None), 5)},
+        "rel_err": {"median": r(pct(rel, 50), 6), "max": r(max(rel, default=None), 6)},
+        "rot_err_deg": {"median": r(pct(rot, 50)), "max": r(max(rot, default=None))},
+        "latency_ms": {"p50": r(pct(lat, 50), 1), "max": r(max(lat, default=None), 1)},
+        "wall_s": r(time.perf_counter() - t0, 1),
+    }
+    out["rows"] = rows
+    return out
+
+
+def print_datasets_table(per_set: dict[str, dict]) -> None:
+    print("\n== real photo sets: registration, leave-one-out localisation")
+    print(
+        "  set                   reg  frag   LOO    med err   max err  unit           "
+        "med rel   max rel  med rot  p50 ms  scene"
+    )
+
+    def f(v, spec):
+        return "-" if v is None else format(v, spec)
+
+    for name, x in per_set.items():
+        lo = x["loo"]
+        print(
+            f"  {name:20s} {x['registered']:2d}/{x['photos']:<2d} {x['fragments']:4d} "
+            f"{lo['found']:2d}/{lo['total']:<2d} {f(lo['pos_err']['median'], '9.4f')} "
+            f"{f(lo['pos_err']['max'], '9.4f')}  {x['unit']:13s} "
+            f"{f(lo['rel_err']['median'], '8.5f')}  {f(lo['rel_err']['max'], '8.5f')} "
+            f"{f(lo['rot_err_deg']['median'], '8.2f')} {f(lo['latency_ms']['p50'], '7.0f')} "
+            f"{x['scene_size']:6.2f}"
+        )
+
+
+def datasets_main(args) -> int:
+    """`--datasets`: registration and leave-one-out localisation on the real photo sets."""
+    config = LocalizerConfig()
+    load0 = [round(v, 2) for v in os.getloadavg()]
+    t_all = time.perf_counter()
+    only = {s.strip() for s in args.sets.split(",") if s.strip()} if args.sets else None
+    work = Path(tempfile.mkdtemp(prefix="bench-loc-datasets-"))
+    info = parallel.init()
+    try:
+        sets, skipped = real_sets(work, only)
+        per_set = {rs.name: real_set(rs, work, config) for rs in sets}
+    finally:
+        if info.started_here:
+            parallel.shutdown()
+        shutil.rmtree(work, ignore_errors=True)
+    if not per_set:
+        print("no real photo set present: nothing measured", file=sys.stderr)
+        return 1
+    result = {
+        "machine": {
+            "cores": os.cpu_count(),
+            "python": platform.python_version(),
+            "load_average_at_start": load0,
+            "load_average_at_end": [round(v, 2) for v in os.getloadavg()],
+        },
+        "note": "measured on a 2-core machine shared with other work",
+        "datasets": str(DATASETS),
+        "config": {
+            "retrieval": config.retrieval,
+            "matching": config.matching,
+            "top_k": config.top_k,
+            "max_side": config.max_side,
+            "max_features": config.max_features,
+            "workers": config.workers or os.cpu_count(),
+        },
+        "method": (
+            "full map of all photos (pipeline.mapping.build_map, default options); then for "
+            "each registered photo a map of all the others, a Localizer on it (warmed with "
+            "one of its own photos, untimed), the left-out photo's bytes localised; a found "
+            "camera centre is put in the reference frame by the similarity (umeyama) fitted "
+            "on the camera centres the leave-one-out map and the reference share, and its "
+            "error is the distance to the reference centre; the rotation error is taken after "
+            "the rotation fitted on the shared cameras' rotations (the centres of a rig "
+            "driven straight fix the tilt about its line poorly: 1.8 deg on virtual-gallery)"
+        ),
+        "scene_size": SCENE_SIZE,
+        "scene_size_why": SCENE_SIZE_WHY,
+        "rel_err": "position error / scene_size",
+        "camera_spread": "largest distance between two reference camera centres (context)",
+        "skipped": skipped,
+        "wall_s": r(time.perf_counter() - t_all, 1),
+        "sets": per_set,
+    }
+    print_datasets_table(per_set)
+    m = result["machine"]
+    print(
+        f"{result['wall_s']} s; load average {m['load_average_at_start']} -> "
+        f"{m['load_average_at_end']} on {os.cpu_count()} cores"
+    )
+    for name, x in per_set.items():
+        for row in x["rows"]:
+            if not row["found"]:
+                print(f"  {name}/{row['name']} not found: {row.get('reason')}")
+            elif "no_error" in row:
+                print(f"  {name}/{row['name']}: {row['no_error']}")
+    write_result(result, Path(args.out or ROOT / "bench/results/localization_datasets.json"))
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scene", default=str(ROOT / "data/scenes/full-1"))
@@ -695,11 +1106,25 @@ def main() -> int:
         f"{','.join(SYNTH)} ('all', the default; '' none)",
     )
     ap.add_argument(
+        "--datasets",
+        action="store_true",
+        help="registration and leave-one-out localisation on the real photo sets in "
+        f"{DATASETS} instead of --scene",
+    )
+    ap.add_argument(
+        "--sets",
+        default=None,
+        help="with --datasets: a comma list of the sets to run (default all present)",
+    )
+    ap.add_argument(
         "--out",
         default=None,
-        help="default bench/results/localization.json (--seeds: localization_seeds.json)",
+        help="default bench/results/localization.json (--seeds: localization_seeds.json, "
+        "--datasets: localization_datasets.json)",
     )
     args = ap.parse_args()
+    if args.datasets:
+        return datasets_main(args)
     if args.seeds:
         return seeds_main(args)
     args.out = args.out or str(ROOT / "bench/results/localization.json")
