@@ -208,3 +208,62 @@ def test_a_killed_worker_does_not_take_the_map_down(loc, queries):
     a = loc.localize(queries[0]["bytes"], queries[0]["name"])
     assert a["found"]
     assert pid not in [p for p, _ in loc.worker_memory()]
+
+
+def _motion_blurred(data: bytes, length: int, theta: float) -> bytes:
+    """The photo blurred along a `length`-pixel line at angle `theta` (in linear light),
+    saved again as JPEG with its Exif."""
+    import io
+
+    import cv2
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as im:
+        exif = im.info.get("exif", b"")
+        lin = (np.asarray(im.convert("RGB"), dtype=np.float32) / 255.0) ** 2.2
+    k = np.zeros((length + 2, length + 2), np.float32)
+    c, h = (length + 1) / 2, (length - 1) / 2
+    d = np.array([np.cos(theta), np.sin(theta)]) * h
+    cv2.line(k, tuple(np.round((c - d) * 16).astype(int)), tuple(np.round((c + d) * 16).astype(int)),
+             1.0, 1, cv2.LINE_AA, shift=4)  # fmt: skip
+    lin = cv2.filter2D(lin, -1, k / k.sum(), borderType=cv2.BORDER_REFLECT)
+    out = io.BytesIO()
+    Image.fromarray(np.round(255 * lin ** (1 / 2.2)).astype(np.uint8)).save(out, "JPEG", exif=exif)
+    return out.getvalue()
+
+
+def test_motion_blurred_queries_are_placed_right_or_not_at_all(loc_small_bundle, queries):
+    """Strong motion blur: the guided second look (docs/localization.md) places photos the
+    candidates and direct matching cannot, and neither way gives a wrong answer."""
+    from dataclasses import replace
+
+    from pipeline.localization.guided import GuidedOptions
+
+    rng = np.random.default_rng(7)
+    blurred = [
+        (q, _motion_blurred(q["bytes"], 25, rng.uniform(0, np.pi)))
+        for q in queries
+        if q["positive"] and q["variant"] in ("novel", "mapping", "lighting")
+    ]
+    plain_cfg = LocalizerConfig(workers=2, guided=GuidedOptions(enabled=False))
+    results = {}
+    for label, cfg in (
+        ("plain", plain_cfg),
+        ("guided", replace(plain_cfg, guided=GuidedOptions())),
+    ):
+        found, used = 0, 0
+        with Localizer(loc_small_bundle, label, cfg) as lz:
+            for q, data in blurred:
+                a = lz.localize(data, q["name"])
+                if not a["found"]:
+                    continue
+                err = np.linalg.norm(
+                    np.array(a["position"]) - Pose.from_json(q["cam_from_world"]).center
+                )
+                assert err < 0.5, f"{label}: {q['name']} placed {err:.2f} m off"
+                found += 1
+                used += bool(a["diagnostics"].get("guided"))
+        results[label] = (found, used)
+    print(len(blurred), results)
+    assert results["guided"][0] >= results["plain"][0] + 1
+    assert results["guided"][1] >= 1

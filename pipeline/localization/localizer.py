@@ -15,6 +15,7 @@ map's bounds, at a plausible height). Nothing is written to disk.
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 import time
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.localization.guided import GuidedOptions, decoys
 from pipeline.localization.index import index_folder
 from pipeline.localization.matching import Matches, MatchOptions, merge, merge_top_two
 from pipeline.localization.pool import (
@@ -31,9 +33,18 @@ from pipeline.localization.pool import (
     MatcherPool,
     w_extract_safe,
     w_match,
+    w_match_guided,
     w_match_union,
 )
-from pipeline.localization.pose import PoseOptions, best_pose, camera_hypotheses, sanity_reason
+from pipeline.localization.pose import (
+    CameraHypothesis,
+    PoseOptions,
+    PoseResult,
+    best_pose,
+    camera_hypotheses,
+    estimate_pose,
+    sanity_reason,
+)
 from pipeline.localization.query import DEFAULT_MAX_FEATURES, DEFAULT_MAX_SIDE, BadImage
 
 MIN_QUERY_FEATURES = 50
@@ -59,6 +70,8 @@ class LocalizerConfig:
     workers: int = 0  # 0: one per core
     match: MatchOptions = field(default_factory=MatchOptions)
     pose: PoseOptions = field(default_factory=PoseOptions)
+    # When both passes fail for want of matches: matching guided by their tentative pose.
+    guided: GuidedOptions = field(default_factory=GuidedOptions)
 
 
 def _version_of(bundle: Path) -> str:
@@ -225,13 +238,88 @@ class Localizer:
 
         direct = cfg.retrieval == "direct"
         found, kw = self._match_and_pose(st, pool, ex, direct, stages, diag, "")
-        if not found and not direct and cfg.fallback_direct and kw.pop("_retry", False):
+        tried = [kw.pop("_matches", None)]
+        if not found and not direct and cfg.fallback_direct and kw.get("_retry"):
             # The candidates did not hold the photo's place (blur and novel views defeat
             # global descriptors more than local matching): match against every point.
             diag["first_pass"] = kw.get("reason")
             found, kw = self._match_and_pose(st, pool, ex, True, stages, diag, "fallback_")
+            tried.append(kw.pop("_matches", None))
+        if not found and cfg.guided.enabled and kw.get("_retry"):
+            ok, gkw = self._guided(st, pool, ex, [m for m in tried if m is not None], stages, diag)
+            if ok or "inliers" in gkw:  # the guided pass got as far as a pose: its answer
+                found, kw = ok, gkw
         kw.pop("_retry", None)
         return answer(found, **kw)
+
+    def _guided(
+        self,
+        st: _MapState,
+        pool: MatcherPool,
+        ex: Extracted,
+        tried: list[Matches],
+        stages: dict,
+        diag: dict,
+    ) -> tuple[bool, dict]:
+        """The guided second look (pipeline.localization.guided): a tentative pose from
+        the passes' matches together, matching guided by it and by two decoys (the chance
+        level), the pose again from the guided matches, accepted on the usual terms and
+        above chance."""
+        cfg, g = self.config, self.config.guided
+        feats = ex.features
+        t0 = time.perf_counter()
+        m = merge(tried)
+        p2d, p3d = feats.keypoints[m.query_idx], st.points[m.point_idx]
+        hyps = camera_hypotheses(feats.prior, feats.width, feats.height, st.cameras)
+        tent, _ = best_pose(p2d, p3d, hyps, cfg.pose, feats.scale, feats.width, feats.height)
+        if tent is None:
+            stages["guided"] = (time.perf_counter() - t0) * 1e3
+            return False, {"reason": "no tentative pose"}
+        diag["guided_tentative"] = {"inliers": tent.inliers, "ratio": round(tent.inlier_ratio, 3)}
+        if tent.inliers < g.min_tentative_inliers or tent.inlier_ratio < cfg.pose.min_inlier_ratio:
+            stages["guided"] = (time.perf_counter() - t0) * 1e3
+            return False, {"reason": "tentative pose too weak"}
+        radius = g.radius_px * max(feats.scale, 1.0)
+        yaw = math.atan(g.decoy_shift_radii * radius / tent.camera.mean_focal_length())
+        poses = [(tent.pose.R, tent.pose.t), *decoys(tent.pose.R, tent.pose.t, yaw)]
+        futs = [
+            pool.submit(w_match_guided, feats.keypoints, feats.descriptors, R, t, tent.camera,
+                        radius, cfg.match)
+            for R, t in poses
+        ]  # fmt: skip
+        found = [f.result() for f in futs]
+        t1 = time.perf_counter()
+        stages["guided_match"] = max(ms for _, ms in found)
+        hyp = CameraHypothesis(tent.camera, False, tent.focal_source)
+
+        def pose_of(gm: Matches) -> PoseResult | None:
+            return estimate_pose(feats.keypoints[gm.query_idx], st.points[gm.point_idx], hyp,
+                                 cfg.pose, feats.scale)  # fmt: skip
+
+        res = pose_of(found[0][0])
+        chance = max((r.inliers for r in map(pose_of, (gm for gm, _ in found[1:])) if r), default=0)
+        stages["guided_pose"] = (time.perf_counter() - t1) * 1e3
+        diag["guided_correspondences"] = len(found[0][0].query_idx)
+        diag["guided_chance_inliers"] = chance
+        if res is None:
+            return False, {"reason": "no pose from guided matches"}
+        need = max(cfg.pose.min_inliers, math.ceil(g.chance_factor * chance))
+        if res.inliers < need or res.inlier_ratio < cfg.pose.min_inlier_ratio:
+            return False, {
+                "reason": f"guided: {res.inliers} inliers at ratio {res.inlier_ratio:.2f}, "
+                f"{need} needed ({chance} by chance)",
+                "inliers": res.inliers,
+            }
+        bad = sanity_reason(res.pose, st.bounds, cfg.pose)
+        if bad:
+            return False, {"reason": bad, "inliers": res.inliers}
+        diag.update(
+            inlier_ratio=round(res.inlier_ratio, 3),
+            focal_px=round(res.focal_px, 1),
+            focal_source=res.focal_source,
+            guided=True,
+        )
+        return True, _pose_fields(res)
 
     def _match_and_pose(
         self,
@@ -274,7 +362,11 @@ class Localizer:
         if len(matches.query_idx) < cfg.pose.min_inliers:
             stages[prefix + "merge"] = (time.perf_counter() - t_m1) * 1e3
             n_m = len(matches.query_idx)
-            return False, {"reason": f"no matching map photo ({n_m} matches)", "_retry": True}
+            return False, {
+                "reason": f"no matching map photo ({n_m} matches)",
+                "_retry": True,
+                "_matches": matches,
+            }
         t_p0 = time.perf_counter()
         stages[prefix + "merge"] = (t_p0 - t_m1) * 1e3
         p2d = feats.keypoints[matches.query_idx]
@@ -283,7 +375,7 @@ class Localizer:
         res, why = best_pose(p2d, p3d, hyps, cfg.pose, feats.scale, feats.width, feats.height)
         stages[prefix + "pose"] = (time.perf_counter() - t_p0) * 1e3
         if res is None:
-            return False, {"reason": why, "_retry": why == "no pose found"}
+            return False, {"reason": why, "_retry": why == "no pose found", "_matches": matches}
         diag.update(
             inlier_ratio=round(res.inlier_ratio, 3),
             focal_px=round(res.focal_px, 1),
@@ -294,19 +386,26 @@ class Localizer:
                 "reason": f"too few inliers ({res.inliers})",
                 "inliers": res.inliers,
                 "_retry": True,
+                "_matches": matches,
             }
         if res.inlier_ratio < cfg.pose.min_inlier_ratio:
             return False, {
                 "reason": f"inlier ratio too low ({res.inlier_ratio:.2f})",
                 "inliers": res.inliers,
                 "_retry": True,
+                "_matches": matches,
             }
         bad = sanity_reason(res.pose, st.bounds, cfg.pose)
         if bad:
             return False, {"reason": bad, "inliers": res.inliers}
-        return True, {
-            "position": [round(float(v), 4) for v in res.pose.center],
-            "cam_from_world": res.pose.to_json(),
-            "heading_deg": round(res.pose.heading_deg, 2),
-            "inliers": res.inliers,
-        }
+        return True, _pose_fields(res)
+
+
+def _pose_fields(res: PoseResult) -> dict:
+    """The answer's fields of an accepted pose."""
+    return {
+        "position": [round(float(v), 4) for v in res.pose.center],
+        "cam_from_world": res.pose.to_json(),
+        "heading_deg": round(res.pose.heading_deg, 2),
+        "inliers": res.inliers,
+    }

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.localization.guided import guided_matches, project
 from pipeline.localization.index import MapIndex, load_index
 from pipeline.localization.matching import (
     Matches,
@@ -100,6 +101,24 @@ def w_match_union(
         pts = candidate_points(_index(), images)[part::parts]
     tt = top_two(_index(), desc_u8, pts)
     return tt, (time.perf_counter() - t0) * 1e3
+
+
+def w_match_guided(
+    keypoints: np.ndarray,
+    desc_u8: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    camera,
+    radius_px: float,
+    opts: MatchOptions,
+) -> tuple[Matches, float]:
+    """Guided matching (pipeline.localization.guided) at the pose (R, t) of `camera` (a
+    pycolmap.Camera of the query's size) against every map point it sees."""
+    t0 = time.perf_counter()
+    index = _index()
+    ids, uv = project(index.points, R, t, camera.img_from_cam, camera.width, camera.height)
+    m = guided_matches(keypoints, desc_u8, ids, uv, index.point_desc[ids], radius_px, opts)
+    return m, (time.perf_counter() - t0) * 1e3
 
 
 def w_match_direct(desc_u8: np.ndarray, opts: MatchOptions) -> tuple[Matches, float]:
