@@ -112,9 +112,13 @@ class GuidedOptions:
     # measured on the query itself, by guided matching at decoy poses (the tentative
     # camera turned left and right by the angle that moves the image centre this many
     # search radii). The pose is accepted only with `chance_factor` times the inliers
-    # of the better decoy (and PoseOptions' count and ratio).
+    # of the better decoy (and PoseOptions' count and ratio). Chosen on tuning seeds
+    # varied-3 and -10, with the tentative-pose test switched off to see the negatives:
+    # photos of an unmapped room reached 0.8-2.9 times their chance level (2.9: a wall
+    # of drawers, a pattern that repeats along the wall as the map's drawers do); the
+    # blurred photos this pass exists for, 5.6-25 (4 is the geometric middle of the gap).
     decoy_shift_radii: float = 5.0
-    chance_factor: float = 2.0
+    chance_factor: float = 4.0
 
 
 def decoys(R: np.ndarray, t: np.ndarray, yaw_rad: float) -> list[tuple[np.ndarray, np.ndarray]]:
