@@ -77,7 +77,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -487,6 +487,7 @@ def variant_stats(rows: list[dict]) -> dict:
     # How they were answered: after the direct-matching fallback; the focal length used.
     diags = [x.get("diagnostics") or {} for x in rows]
     out["fallback_direct"] = sum("first_pass" in d for d in diags)
+    out["guided"] = sum(bool(d.get("guided")) for d in diags)  # placed by the guided pass
     out["focal_source"] = dict(Counter(d["focal_source"] for d in diags if "focal_source" in d))
     out["latency_ms"] = {"p50": r(pct(lat, 50), 1), "p95": r(pct(lat, 95), 1)}
     return out
@@ -537,6 +538,8 @@ def seeds_main(args) -> int:
     import navigation_scenes as scenes  # bench/, on sys.path as this script's folder
 
     config = LocalizerConfig()
+    if args.without_guided:
+        config = replace(config, guided=replace(config.guided, enabled=False))
     spec = synth_spec(args)
     load0 = [round(v, 2) for v in os.getloadavg()]
     t_all = time.perf_counter()
@@ -629,6 +632,7 @@ def seeds_main(args) -> int:
             "max_side": config.max_side,
             "max_features": config.max_features,
             "workers": config.workers or os.cpu_count(),
+            "guided": asdict(config.guided),
         },
         "correct_within_m": CORRECT_M,
         "rate": "positives: found within correct_within_m / all; negatives: rejected / all",
@@ -650,10 +654,11 @@ def seeds_main(args) -> int:
 
     names = ", ".join(per_seed)
     print(f"\n== over {len(per_seed)} seed(s) ({names}); rate: within {CORRECT_M} m / rejected")
-    print("   (fallback: answered after matching every 3D point, the candidates gave no pose)")
+    print("   (fallback: answered after matching every 3D point, the candidates gave no pose;")
+    print("    guided: placed by the guided second look, docs/localization.md)")
     print(
         "  variant        n  pooled   mean  worst (seed)        found  wrong  FP  med err m   p95 ms"
-        "  fallback"
+        "  fallback  guided"
     )
     for v, c in overall.items():
         found = f"{c['found']:3d}/{c['n']:<3d}" if c["positive"] else "      -"
@@ -663,7 +668,7 @@ def seeds_main(args) -> int:
             f"  {v:12s} {c['n']:3d}  {c['rate']:6.3f} {c['mean_rate']:6.3f} "
             f"{c['worst_rate']:6.3f} ({ws:9s})  {found} {c['wrong']:5d} "
             f"{c['false_positives']:3d} {err if err is not None else '-':>10} {c['latency_ms']['p95']:8}"
-            f"  {c['fallback_direct']:8d}"
+            f"  {c['fallback_direct']:8d}  {c['guided']:6d}"
         )
     o = result["overall"]
     print(
@@ -1098,6 +1103,11 @@ def main() -> int:
         "--noexif-from",
         default="mapping",
         help="with --seeds: the variant whose positives are also run without EXIF ('' none)",
+    )
+    ap.add_argument(
+        "--without-guided",
+        action="store_true",
+        help="with --seeds: the guided second look switched off (to compare)",
     )
     ap.add_argument(
         "--synth",
