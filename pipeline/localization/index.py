@@ -6,9 +6,11 @@
 holds everything localisation needs, in flat arrays that load in well under a second.
 
 What it holds:
-- for every registered map photo, the SIFT descriptors (uint8, COLMAP's quantisation) of its
-  keypoints that have a 3D point, and the index of that point: the candidates' side of the
-  2D-3D matching;
+- for every registered map photo, the 3D points its keypoints observe: the candidates' side
+  of the 2D-3D matching. The keypoints' own descriptors are not kept (`image_desc`: each
+  point's mean descriptor stands for them). They were 64% of the index, 37 of 57 MB for
+  300 photos, and the default matching (`LocalizerConfig.matching = "points"`) compares
+  the query with the mean descriptors only;
 - the 3D points (world frame);
 - two global descriptors per photo, for retrieval of the top-k candidate photos by one
   matrix-vector product: a TF-IDF bag of words over a 1024-word vocabulary, and VLAD over
@@ -37,7 +39,9 @@ import numpy as np
 import pycolmap
 
 INDEX_DIR = "index"  # the bundle folder docs/map_bundle.md reserves for it
-INDEX_SCHEMA = "indoornav-locindex/2"
+# 3: without the per-keypoint descriptors, the global descriptors in float16 (a bundle
+# with an older index gets a new one when it is first opened: index_folder).
+INDEX_SCHEMA = "indoornav-locindex/3"
 # Vocabulary size: ~ a few words per photo's feature cloud; 1024 words separate a few
 # hundred indoor photos well and assign 4000 query descriptors in a few milliseconds.
 DEFAULT_WORDS = 1024
@@ -56,9 +60,8 @@ class MapIndex:
 
     names: list[str]  # per map photo
     image_ids: np.ndarray  # (n,) COLMAP image ids
-    offsets: np.ndarray  # (n+1,) into desc / point_idx
-    desc: np.ndarray  # (N, 128) uint8
-    point_idx: np.ndarray  # (N,) int32 into points
+    offsets: np.ndarray  # (n+1,) into point_idx
+    point_idx: np.ndarray  # (N,) int32 into points: the points each photo observes
     points: np.ndarray  # (P, 3) float64, world frame
     point_ids: np.ndarray  # (P,) COLMAP point3D ids
     point_desc: np.ndarray  # (P, 128) uint8, mean descriptor of each track (direct matching)
@@ -78,6 +81,10 @@ class MapIndex:
 
     def image_slice(self, i: int) -> slice:
         return slice(int(self.offsets[i]), int(self.offsets[i + 1]))
+
+    def image_desc(self, i: int) -> np.ndarray:
+        """(m, 128) uint8: a descriptor per point photo `i` observes (the point's mean)."""
+        return self.point_desc[self.point_idx[self.image_slice(i)]]
 
 
 def _find_model_dir(bundle: Path) -> Path:
@@ -298,16 +305,16 @@ def build_index(
         tmp_npz,
         image_ids=np.array(image_ids, dtype=np.int64),
         offsets=offsets,
-        desc=desc,
         point_idx=point_idx,
         points=points,
         point_ids=p3d_ids,
         point_desc=point_desc,
         vocab=vocab,
         idf=idf,
-        bow=bow.astype(np.float32),
+        # float16 on disk: unit vectors whose dot products only rank photos
+        bow=bow.astype(np.float16),
         vlad_words=vwords.astype(np.float32),
-        vlad=vlad.astype(np.float32),
+        vlad=vlad.astype(np.float16),
         centers=centers_a,
         image_camera=np.array(image_camera, dtype=np.int32),
     )
@@ -357,16 +364,15 @@ def load_index(bundle_dir: str | os.PathLike) -> MapIndex:
         names=list(meta["names"]),
         image_ids=z["image_ids"],
         offsets=z["offsets"],
-        desc=z["desc"],
         point_idx=z["point_idx"],
         points=z["points"],
         point_ids=z["point_ids"],
         point_desc=z["point_desc"],
         vocab=z["vocab"],
         idf=z["idf"],
-        bow=z["bow"],
+        bow=z["bow"].astype(np.float32),
         vlad_words=z["vlad_words"],
-        vlad=z["vlad"],
+        vlad=z["vlad"].astype(np.float32),
         centers=z["centers"],
         cameras=list(meta["cameras"]),
         image_camera=z["image_camera"],

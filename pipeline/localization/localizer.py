@@ -57,9 +57,10 @@ class LocalizerConfig:
     # match against every 3D point, no candidates.
     retrieval: str = "vlad"
     # "points": the query against the candidates' 3D points, each once (its mean
-    # descriptor), split over the workers; "images": against each candidate photo's own
-    # keypoints, photos split over the workers (neighbouring photos share most points,
-    # so this compares the same points several times).
+    # descriptor), split over the workers; "images": against each candidate photo's
+    # points (the same mean descriptors: the index keeps no per-keypoint ones), photos
+    # split over the workers (neighbouring photos share most points, so this compares the
+    # same points several times).
     matching: str = "points"
     # When the candidates give no pose, match once more against every 3D point.
     fallback_direct: bool = True

@@ -89,7 +89,7 @@ def match_images(
     per_image: dict[int, int] = {}
     for i in images:
         sl = index.image_slice(i)
-        qi, mj, dist = _match_block(q, to_unit(index.desc[sl]), opts)
+        qi, mj, dist = _match_block(q, to_unit(index.image_desc(i)), opts)
         qs.append(qi)
         ps.append(index.point_idx[sl][mj].astype(np.int64))
         ds.append(dist)
