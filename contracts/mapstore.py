@@ -43,6 +43,11 @@ from contracts.schemas import BuildJobMessage, check_map_id
 from contracts.storage import LocalStore, NotFound, ObjectStore, StorageError
 
 MANIFEST = "manifest.json"  # the bundle's own manifest (pipeline/mapbundle.py), written last
+# What of a version only grow reads (and a rebuild of its localisation index): the COLMAP
+# database and the retrieval vectors (pipeline/mapbundle.py). A server fetches the rest
+# (`fetch(..., live=True)`): on varied-3's 300 photos, 32 of 131 MB.
+DATABASE = "database.db"  # also what a rebuild of the localisation index reads
+GROW_ONLY = (DATABASE, "retrieval.npz")
 _VERSION_RE = re.compile(r"^\d{4,}$")
 
 
@@ -206,9 +211,17 @@ def publish(
     return version
 
 
-def fetch(store: ObjectStore, map_id: str, version: str | None, dest: str | os.PathLike) -> Path:
+def fetch(
+    store: ObjectStore,
+    map_id: str,
+    version: str | None,
+    dest: str | os.PathLike,
+    *,
+    live: bool = False,
+) -> Path:
     """Download a version (None: the current one) into `dest` (created; replaced if it
-    exists) and return it. The download goes to a sibling temp dir first."""
+    exists) and return it; `live`: without what only grow reads (`GROW_ONLY`, fetched
+    later by `fetch_files` if needed). The download goes to a sibling temp dir first."""
     version = version or current(store, map_id)
     if version is None:
         raise NotFound(f"map {map_id!r} has no published version")
@@ -219,7 +232,13 @@ def fetch(store: ObjectStore, map_id: str, version: str | None, dest: str | os.P
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}."))
     try:
-        store.get_dir(vprefix, tmp)
+        if live:
+            prefix = vprefix + "/"
+            for key in store.list(prefix):
+                if key[len(prefix) :] not in GROW_ONLY:
+                    store.get_file(key, tmp / key[len(prefix) :])
+        else:
+            store.get_dir(vprefix, tmp)
         if dest.exists():
             shutil.rmtree(dest)
         os.replace(tmp, dest)
@@ -227,6 +246,16 @@ def fetch(store: ObjectStore, map_id: str, version: str | None, dest: str | os.P
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dest
+
+
+def fetch_files(
+    store: ObjectStore, map_id: str, version: str, names: Iterable[str], dest: str | os.PathLike
+) -> None:
+    """Download some files of a version (paths inside its bundle) into the bundle directory
+    `dest` (each written whole, then renamed: ObjectStore.get_file)."""
+    vprefix = Keys(map_id).version(version)
+    for name in names:
+        store.get_file(f"{vprefix}/{name}", Path(dest) / name)
 
 
 def local_bundle(store: ObjectStore, map_id: str, version: str) -> Path | None:

@@ -99,7 +99,9 @@ class MapVersions:
         return version
 
     def bundle_dir(self, map_id: str, version: str) -> Path:
-        """The version's bundle on local disk, fetched once (a marker says it is whole)."""
+        """The version's bundle on local disk as a server needs it (without what only grow
+        reads: mapstore.GROW_ONLY, see `with_files`), fetched once (a marker says it is
+        whole)."""
         dest = self.cache_dir / map_id / version
         marker = dest / ".fetched"
         if marker.exists():
@@ -109,10 +111,19 @@ class MapVersions:
                 return dest
             part = dest.with_name(dest.name + ".part")
             shutil.rmtree(part, ignore_errors=True)
-            mapstore.fetch(self.store, map_id, version, part)
+            mapstore.fetch(self.store, map_id, version, part, live=True)
             shutil.rmtree(dest, ignore_errors=True)
             part.rename(dest)
             marker.write_text(version)
+        return dest
+
+    def with_files(self, map_id: str, version: str, names: list[str]) -> Path:
+        """`bundle_dir` with some of what it leaves out (mapstore.GROW_ONLY) fetched too."""
+        dest = self.bundle_dir(map_id, version)
+        with self._lock_for((map_id, "more-files:" + version)):
+            missing = [n for n in names if not (dest / n).exists()]
+            if missing:
+                mapstore.fetch_files(self.store, map_id, version, missing, dest)
         return dest
 
     def _lock_for(self, key: tuple[str, str]) -> threading.Lock:

@@ -267,3 +267,44 @@ def test_motion_blurred_queries_are_placed_right_or_not_at_all(loc_small_bundle,
     print(len(blurred), results)
     assert results["guided"][0] >= results["plain"][0] + 1
     assert results["guided"][1] >= 1
+
+
+def test_a_server_fetches_the_live_map_and_the_database_only_for_an_old_index(
+    loc_small_bundle, queries, tmp_path
+):
+    """What only grow reads (mapstore.GROW_ONLY) stays in the store; a version whose
+    localisation index is of an older schema gets its database fetched and is re-indexed."""
+    import shutil
+
+    from contracts import mapstore
+    from contracts.storage import LocalStore
+    from pipeline.localization.index import INDEX_SCHEMA
+    from services.common import MapVersions
+    from services.localize.app import Localizers
+
+    b = tmp_path / "bundle"
+    shutil.copytree(loc_small_bundle, b)
+    store = LocalStore(tmp_path / "store")
+    v1 = mapstore.publish(store, "lib", b)
+    versions = MapVersions(store, tmp_path / "cache", poll_s=0.0)
+    locs = Localizers()
+    q = next(q for q in queries if q["positive"] and q["variant"] == "mapping")
+    try:
+        loc = locs.get(versions, "lib")
+        live = versions.bundle_dir("lib", v1)
+        assert not any((live / n).exists() for n in mapstore.GROW_ONLY)
+        assert loc.localize(q["bytes"], q["name"])["found"]
+
+        index_json = b / "index" / "index.json"
+        meta = json.loads(index_json.read_text())
+        index_json.write_text(json.dumps({**meta, "schema": "indoornav-locindex/2"}))
+        v2 = mapstore.publish(store, "lib", b)
+        loc = locs.get(versions, "lib")
+        assert loc.map_version == v2
+        old = versions.bundle_dir("lib", v2)
+        assert (old / "database.db").is_file()
+        assert json.loads((old / "index" / "index.json").read_text())["schema"] == INDEX_SCHEMA
+        a = loc.localize(q["bytes"], q["name"])
+        assert a["found"] and a["map_version"] == v2
+    finally:
+        locs.close()

@@ -92,6 +92,22 @@ def test_current_moves_only_from_the_expected_version(store, tmp_path):
         mapstore.publish(store, "lib", _bundle(tmp_path / "d", "d"), expected=None)
 
 
+def test_a_live_fetch_leaves_out_what_only_grow_reads_until_asked(store, tmp_path):
+    b = _bundle(tmp_path / "b", "b")
+    assert set(mapstore.GROW_ONLY) == {mapbundle.DATABASE, mapbundle.RETRIEVAL}
+    for name in mapstore.GROW_ONLY:
+        (b / name).write_bytes(f"{name}-b".encode())
+    v = mapstore.publish(store, "lib", b)
+    live = mapstore.fetch(store, "lib", v, tmp_path / "live", live=True)
+    assert (live / "model" / "images.bin").read_bytes() == b"model-b"
+    assert json.loads((live / "manifest.json").read_text())["version"] == v
+    assert not any((live / n).exists() for n in mapstore.GROW_ONLY)
+    mapstore.fetch_files(store, "lib", v, [mapbundle.DATABASE], live)
+    assert (live / mapbundle.DATABASE).read_bytes() == b"database.db-b"
+    whole = mapstore.fetch(store, "lib", v, tmp_path / "whole")
+    assert all((whole / n).read_bytes() == f"{n}-b".encode() for n in mapstore.GROW_ONLY)
+
+
 def test_lease_excludes_renews_and_is_lost_by_a_dead_holder(store):
     a = mapstore.MapLock(store, "lib", "job-a", what="grow job", lease_s=1.2)
     b = mapstore.MapLock(store, "lib", "job-b", lease_s=1.2)

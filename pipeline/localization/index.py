@@ -337,13 +337,19 @@ def _schema(folder: Path) -> str | None:
         return None
 
 
+def index_is_current(bundle_dir: str | os.PathLike) -> bool:
+    """Whether the bundle has an index of this schema (else `index_folder` builds one,
+    from the bundle's model and database)."""
+    folder = Path(bundle_dir) / INDEX_DIR
+    return (folder / "index.npz").exists() and _schema(folder) == INDEX_SCHEMA
+
+
 def index_folder(bundle_dir: str | os.PathLike) -> Path:
     """The index folder of a bundle, built first if the bundle has none or has one of an
     older schema (a bundle published before this version of the index)."""
-    folder = Path(bundle_dir) / INDEX_DIR
-    if not (folder / "index.npz").exists() or _schema(folder) != INDEX_SCHEMA:
+    if not index_is_current(bundle_dir):
         build_index(bundle_dir)
-    return folder
+    return Path(bundle_dir) / INDEX_DIR
 
 
 def load_index(bundle_dir: str | os.PathLike) -> MapIndex:

@@ -23,6 +23,7 @@ from fastapi.routing import APIRoute
 from python_multipart.multipart import parse_options_header
 from starlette.formparsers import MultiPartException, MultiPartParser
 
+from contracts import mapstore
 from contracts.schemas import LocalizePublic
 from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services.common import (
@@ -92,6 +93,7 @@ class Localizers:
 
     def get(self, versions: MapVersions, map_id: str):
         try:
+            from pipeline.localization.index import index_is_current
             from pipeline.localization.localizer import Localizer
         except ImportError as exc:
             raise NotAvailable("localisation", str(exc)) from None
@@ -106,6 +108,9 @@ class Localizers:
             if loc is not None and loc.map_version == version:
                 return loc
             bundle: Path = versions.bundle_dir(map_id, version)
+            if not index_is_current(bundle):
+                # Published before this index schema: rebuilt here, from the database.
+                bundle = versions.with_files(map_id, version, [mapstore.DATABASE])
             if loc is None:
                 loc = Localizer(bundle, map_version=version)
                 self._by_map[map_id] = loc
