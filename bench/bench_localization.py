@@ -275,6 +275,19 @@ def print_table(title: str, res: dict) -> None:
             print(f"  FALSE POSITIVE {row['name']} ({row['inliers']} inliers)")
 
 
+def config_record(config: LocalizerConfig) -> dict:
+    """The Localizer settings a result was measured with."""
+    return {
+        "retrieval": config.retrieval,
+        "matching": config.matching,
+        "top_k": config.top_k,
+        "max_side": config.max_side,
+        "max_features": config.max_features,
+        "workers": config.workers or os.cpu_count(),
+        "guided": asdict(config.guided),
+    }
+
+
 def write_result(result: dict, out: Path) -> None:
     """The results as JSON at `out`, replaced whole (never half written)."""
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -625,15 +638,7 @@ def seeds_main(args) -> int:
             "load_average_at_end": [round(v, 2) for v in os.getloadavg()],
         },
         "note": "measured on a 2-core machine shared with other work (rendering and mapping)",
-        "config": {
-            "retrieval": config.retrieval,
-            "matching": config.matching,
-            "top_k": config.top_k,
-            "max_side": config.max_side,
-            "max_features": config.max_features,
-            "workers": config.workers or os.cpu_count(),
-            "guided": asdict(config.guided),
-        },
+        "config": config_record(config),
         "correct_within_m": CORRECT_M,
         "rate": "positives: found within correct_within_m / all; negatives: rejected / all",
         "noexif_from": spec.get("noexif"),
@@ -1038,14 +1043,7 @@ def datasets_main(args) -> int:
         },
         "note": "measured on a 2-core machine shared with other work",
         "datasets": str(DATASETS),
-        "config": {
-            "retrieval": config.retrieval,
-            "matching": config.matching,
-            "top_k": config.top_k,
-            "max_side": config.max_side,
-            "max_features": config.max_features,
-            "workers": config.workers or os.cpu_count(),
-        },
+        "config": config_record(config),
         "method": (
             "full map of all photos (pipeline.mapping.build_map, default options); then for "
             "each registered photo a map of all the others, a Localizer on it (warmed with "

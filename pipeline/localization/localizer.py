@@ -288,19 +288,19 @@ class Localizer:
                         radius, cfg.match)
             for R, t in poses
         ]  # fmt: skip
-        found = [f.result() for f in futs]
+        runs = [f.result() for f in futs]
         t1 = time.perf_counter()
-        stages["guided_match"] = max(ms for _, ms in found)
+        stages["guided_match"] = max(ms for _, ms in runs)
         hyp = CameraHypothesis(tent.camera, False, tent.focal_source)
 
         def pose_of(gm: Matches) -> PoseResult | None:
             return estimate_pose(feats.keypoints[gm.query_idx], st.points[gm.point_idx], hyp,
                                  cfg.pose, feats.scale)  # fmt: skip
 
-        res = pose_of(found[0][0])
-        chance = max((r.inliers for r in map(pose_of, (gm for gm, _ in found[1:])) if r), default=0)
+        res = pose_of(runs[0][0])
+        chance = max((r.inliers for r in map(pose_of, (gm for gm, _ in runs[1:])) if r), default=0)
         stages["guided_pose"] = (time.perf_counter() - t1) * 1e3
-        diag["guided_correspondences"] = len(found[0][0].query_idx)
+        diag["guided_correspondences"] = len(runs[0][0].query_idx)
         diag["guided_chance_inliers"] = chance
         if res is None:
             return False, {"reason": "no pose from guided matches"}
