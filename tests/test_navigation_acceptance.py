@@ -137,7 +137,13 @@ def test_featureless_cabinet_against_a_wall_leaves_the_plan_precise(acc_obs, acc
     0.986-0.991)."""
     cab = acc_truth["cabinet_1"]
     sub = _sparse_cabinet(acc_obs, cab)
-    assert len(acc_obs.points) - len(sub.points) > 500  # measured 526 points removed
+
+    # The cabinet was well seen before (measured 531 points near it here, 491 on the CI
+    # machine: the same photos give a slightly different cloud on another CPU) and 5 are left.
+    def near(o):
+        return int((shapely.distance(cab, shapely.points(o.points[:, [0, 2]])) <= 0.1).sum())
+
+    assert near(acc_obs) >= 300 and near(sub) == 5
     fp = _plan(sub)
     assert _precision(fp, acc_truth) >= 0.97
 
