@@ -7,6 +7,8 @@ World frame: metres, +Y up, floor at y = 0, plan coordinates (x, z).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import shapely
@@ -378,28 +380,30 @@ def test_cluster_obstacles_low_cluster_gets_its_convex_hull():
 SOLID = (3.5, 3.6, 4.5, 4.4, 1.0)  # x0, z0, x1, z1, height: a plain 1 x 0.8 m cabinet
 
 
-def _shadow_grid(with_box: bool):
-    """An 8 x 8 m room seen by 16 cameras on a circle around its centre: points on the
-    walls, the floor and (with_box) the faces of a solid box in the middle, each seen by
-    every camera whose segment to it the box does not block."""
+def _shadow_grid(with_box: bool, solid=SOLID, face_points: int = 60, centre=(4.0, 4.0), r=2.5):
+    """An 8 x 8 m room seen by 16 cameras on a circle (radius `r` around `centre`):
+    points on the walls, the floor and (with_box) `face_points` on each face of a solid
+    box and its top, each seen by every camera whose segment to it the box does not
+    block."""
     rng = np.random.default_rng(8)
     W = D = 8.0
     parts = [_wall_points(0, 0, W, D, n=400, y=(0.02, 2.8), noise=0.0, seed=8)]
     parts.append(np.column_stack([rng.uniform(0.1, W - 0.1, 1500), np.zeros(1500),
                                   rng.uniform(0.1, D - 0.1, 1500)]))  # fmt: skip
-    x0, z0, x1, z1, h = SOLID
+    x0, z0, x1, z1, h = solid
     if with_box:
         c = [(x0, z0), (x1, z0), (x1, z1), (x0, z1)]
         for a, b in zip(c, c[1:] + c[:1], strict=True):
-            t = rng.random(60)[:, None]
+            t = rng.random(face_points)[:, None]
             xz = np.asarray(a) + t * (np.asarray(b) - np.asarray(a))
-            parts.append(np.column_stack([xz[:, 0], rng.uniform(0.02, h, 60), xz[:, 1]]))
-        parts.append(np.column_stack([rng.uniform(x0, x1, 60), np.full(60, h),
-                                      rng.uniform(z0, z1, 60)]))  # fmt: skip
+            y = rng.uniform(0.02, h, face_points)
+            parts.append(np.column_stack([xz[:, 0], y, xz[:, 1]]))
+        parts.append(np.column_stack([rng.uniform(x0, x1, face_points), np.full(face_points, h),
+                                      rng.uniform(z0, z1, face_points)]))  # fmt: skip
     pts = np.vstack(parts)
     ang = np.linspace(0, 2 * np.pi, 16, endpoint=False)
-    cams = np.column_stack([4 + 2.5 * np.cos(ang), 1.5 + 0.1 * np.sin(3 * ang),
-                            4 + 2.5 * np.sin(ang)])  # fmt: skip
+    cams = np.column_stack([centre[0] + r * np.cos(ang), 1.5 + 0.1 * np.sin(3 * ang),
+                            centre[1] + r * np.sin(ang)])  # fmt: skip
     lo, hi = np.array([x0, 0.0, z0]), np.array([x1, h, z1])
     op, oc = [], []
     for k, cam in enumerate(cams):
@@ -433,6 +437,31 @@ def test_solid_shadows_find_a_plain_box_and_nothing_in_the_open():
     i, j = grid.cell_of([[4.0, 4.0]])[0]
     assert grid.seen_below(0.4)[i, j]
     assert solid_shadows(grid, room, P) == []
+
+
+def test_solid_shadows_near_a_wall_need_their_faces_seen():
+    """Near a wall rays seldom go low, so a region no ray crossed low is found there
+    whether or not a solid stands in it: the rays a solid stopped ended on its faces
+    (FloorplanParams.shadow_wall_points_per_m). A box 0.6 m from the wall with its faces
+    mapped is found; the same box with 2 points a face (the phantoms measured on the
+    rendered rooms had 0.2-2 a metre of outline) is not, though the older rule (3 points
+    in all) took it."""
+    near = (0.6, 3.6, 1.4, 4.4, 1.0)
+    assert near[0] < P.shadow_wall_m
+    footprint = box(*near[:2], *near[2:4])
+
+    def found(face_points, params=P):
+        grid, room = _shadow_grid(True, near, face_points, centre=(4.5, 4.0), r=2.0)
+        shadows = solid_shadows(grid, room, params)
+        return shapely.union_all([o.polygon for o in shadows]) if shadows else Polygon()
+
+    seen = found(60)
+    # Covered, and what more is found lies between it and the wall (hidden low there too).
+    assert seen.intersection(footprint).area > 0.8 * footprint.area
+    assert seen.difference(box(0.0, 3.5, 1.5, 4.5)).area < 0.05
+    assert found(2).intersection(footprint).area < 0.05
+    loose = dataclasses.replace(P, shadow_wall_points_per_m=0.0)
+    assert found(2, loose).intersection(footprint).area > 0.5 * footprint.area
 
 
 def _slab_seen(pts, cam, lo, hi) -> np.ndarray:

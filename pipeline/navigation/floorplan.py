@@ -254,9 +254,17 @@ class FloorplanParams:
     # `shadow_ring_m` around it, at least `shadow_low_share` of the cells were crossed
     # `shadow_drop_m` lower (the rays went around it), it holds at least
     # `shadow_min_points` map points below T in voxels the rays left occupied
-    # (within `shadow_support_m` of it: points on its faces lie on its edge) (a gap in coverage holds none), and it lies
-    # `shadow_wall_m` from the walls or fills `shadow_fill` of its rectangle (near a
-    # wall, where rays seldom go low, an unseen wedge is no cabinet).
+    # (within `shadow_support_m` of it: points on its faces lie on its edge; a gap in
+    # coverage holds none), and it lies `shadow_wall_m` from the walls or, nearer, fills
+    # `shadow_fill` of its rectangle and holds `shadow_wall_points_per_m` such points a
+    # metre of its outline. Near a wall rays seldom go low, so an area nobody looked at
+    # low is a candidate whether or not a solid stands there; the rays a solid stopped
+    # ended on its faces. Measured on rendered rooms varied-1..10 (the accepted
+    # footprints): the 11 that covered no true obstacle had 0.2-2.1 points a metre
+    # (one 9.8, on 0.1 m^2), the true ones within 0.5 m of a wall 17.6 or more, those
+    # 0.5-1 m away 74 and 264: 5 a metre within 1 m (from 0.5 m without the count) took
+    # the rooms' obstacle IoU from 0.584 to 0.608 (worst 0.455 -> 0.505) and walkable
+    # IoU from 0.941 to 0.948 (worst 0.884 -> 0.912), no route crossing either way.
     shadow_min_m: float = 0.4
     shadow_max_m: float = 1.8
     shadow_step_m: float = 0.1
@@ -268,7 +276,8 @@ class FloorplanParams:
     shadow_low_share: float = 0.6
     shadow_min_points: int = 3
     shadow_support_m: float = 0.1
-    shadow_wall_m: float = 0.5
+    shadow_wall_m: float = 1.0
+    shadow_wall_points_per_m: float = 5.0
     shadow_fill: float = 0.75
     # With the rays, make the room its outline's minimum rotated rectangle (a wall hidden
     # behind wall cases has no points, so the outline follows their fronts; what of the
@@ -959,6 +968,8 @@ def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> lis
         # Points on its faces lie on the footprint's edge: count them 0.1 m around it.
         grown = ndi.grey_dilation(lab, size=(2 * support_r + 1, 2 * support_r + 1))
         support = ndi.sum(pts, grown, idx)
+        edge = mask & ~ndi.binary_erosion(mask)
+        perimeter = ndi.sum(edge, lab, idx) * c
         ok = (area >= p.shadow_min_m2) & (area <= p.shadow_max_m2)
         ok &= np.nan_to_num(low) >= p.shadow_low_share
         ok &= support >= p.shadow_min_points
@@ -971,6 +982,8 @@ def solid_shadows(grid: OccupancyGrid, room: Polygon, p: FloorplanParams) -> lis
             if p.shadow_wall_m < 0 or room.exterior.distance(mp) <= p.shadow_wall_m:
                 rect = shapely.minimum_rotated_rectangle(mp).buffer(c / 2, join_style="mitre")
                 if comp.sum() * c * c < p.shadow_fill * rect.area:
+                    continue
+                if support[L - 1] < p.shadow_wall_points_per_m * perimeter[L - 1]:
                     continue
             solid[sl] |= comp
             heights[sl] = np.where(comp, np.maximum(heights[sl], T), heights[sl])
