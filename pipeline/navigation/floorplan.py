@@ -199,8 +199,15 @@ class FloorplanParams:
     floor_bin_m: float = 0.02
     floor_peak_ratio: float = 3.0
     floor_min_share: float = 0.02
-    # Room outline input: a plan cell counts with 2+ points or 2+ cells within this (m).
+    # Room outline input: cells closer than `room_cell_neighbour_m` (m) form groups; a
+    # group counts when it holds `room_group_min_points` map points. Wrong matches seen
+    # through a wall lie beyond it in ones and twos (0.2-0.4% of the precise points of
+    # varied-1..10, 0.3 m out or more); the hull through them cut 1-2 m^2 wedges out of
+    # the floor beyond the wall. Counting each cell with 2 points or a neighbour, the
+    # rooms' obstacle IoU was 0.608 (worst 0.505); with groups of 10 points, 0.622
+    # (0.551), walkable IoU 0.948 -> 0.949 (worst 0.912 -> 0.910), no route crossing.
     room_cell_neighbour_m: float = 0.3
+    room_group_min_points: int = 10
     # Room outline: gaps between the hull and its rectangle smaller than this are ignored
     # (m^2); wall support is sampled every `room_support_step_m` and counts within
     # `room_support_m` of a cell (m).
@@ -764,11 +771,15 @@ def floor_and_ceiling(y: np.ndarray, cam_y: np.ndarray, p: FloorplanParams):
 def room_outline(xz: np.ndarray, cam_xz: np.ndarray, p: FloorplanParams) -> Polygon:
     """Stage 4: the room outline from every inlier (floor and ceiling too: they reach the
     walls where a plain wall has no features) and the cameras. Walls bound that set, so a
-    tight concave hull follows them. Cells with a single point and no neighbour are
-    stray points outside the room."""
+    tight concave hull follows them. Groups of cells holding fewer than
+    `room_group_min_points` points are stray points outside the room."""
     cells, _, counts = _grid_cells(xz, p.room_grid_m)
-    near = cKDTree(cells).query_ball_point(cells, p.room_cell_neighbour_m, return_length=True)
-    room = _room_outline(np.vstack([cells[(counts >= 2) | (near >= 2)], cam_xz]), p)
+    pairs = cKDTree(cells).query_pairs(p.room_cell_neighbour_m, output_type="ndarray")
+    n = len(cells)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, group = connected_components(graph, directed=False)
+    held = np.bincount(group, weights=counts)[group]
+    room = _room_outline(np.vstack([cells[held >= p.room_group_min_points], cam_xz]), p)
     if room.is_empty or room.area < p.min_room_m2:
         raise FloorplanError(
             f"room outline is empty or smaller than {p.min_room_m2} m^2: is the map metric?"
