@@ -178,6 +178,18 @@ def test_carve_passes_hits_and_stop_short():
     assert g.passes.sum() == along.sum()
 
 
+def test_lowest_crossing_counts_the_rays_asked_for():
+    """One level ray at 0.45 m and two at 1.05 m over the same cells: the lowest band
+    crossed is 0.4 m by one ray, 1.0 m by two."""
+    cams = np.array([[0.025, 0.45, 0.525], [0.025, 1.05, 0.525], [0.025, 1.05, 0.525]])
+    pts = np.array([[3.025, 0.45, 0.525], [3.025, 1.05, 0.525]])
+    g = carve(pts, cams, [0, 1, 1], [0, 1, 2], OP, bounds=BOUNDS)
+    i, j = g.cell_of([[1.525, 0.525]])[0]
+    assert g.lowest_crossing_m()[i, j] == pytest.approx(0.4)
+    assert g.lowest_crossing_m(2)[i, j] == pytest.approx(1.0)
+    assert g.lowest_crossing_m(3)[i, j] == pytest.approx(OP.max_height_m)
+
+
 def test_carve_counts_one_pass_per_ray_and_voxel():
     cam, point = np.array([[0.025, 1.05, 0.525]]), np.array([[3.025, 1.05, 0.525]])
     fine = carve(point, cam, [0], [0], OccupancyParams(step_m=0.01), bounds=BOUNDS)

@@ -163,6 +163,12 @@ class FloorplanParams:
     behind_drop_m: float = 0.2
     behind_gap_cells: int = 1
     behind_open_m: float = 0.1
+    # A cell counts as crossed lower once this many rays did: one ray is weak evidence
+    # (log-odds -0.4, OctoMap's p = 0.4), and a single shallow ray under a table top
+    # stopped the march at its front edge. varied-1..10 with 1 / 2 / 3: the least
+    # coverage of an obstacle 0.326 / 0.418 / 0.469, 12 / 10 / 10 obstacles under 80%,
+    # obstacle IoU 0.622 / 0.623 / 0.618, worst route 1.175 / 1.175 / 1.211.
+    behind_min_passes: int = 2
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
@@ -461,10 +467,10 @@ def _extend_behind(obstacles: list, grid: OccupancyGrid, room: Polygon, p: Floor
     op = grid.params
     c = op.cell_m
     nx, nz, nb = grid.shape
-    lowest = grid.lowest_crossing_m()
     gx, gz = grid.centres()
     X, Z = np.meshgrid(gx, gz, indexing="ij")
     inside = shapely.contains_xy(room, X, Z)
+    lowest = grid.lowest_crossing_m(p.behind_min_passes)
     steps = int(np.ceil(p.behind_max_m / c))
     n = 0
     for k, o in enumerate(obstacles):

@@ -75,10 +75,10 @@ class OccupancyGrid:
         k = self.band_of(height_m)
         return self.passes[:, :, :k].sum(axis=2) >= min_passes
 
-    def lowest_crossing_m(self) -> np.ndarray:
-        """(nx, nz): the bottom of the lowest band a ray crossed in each plan cell, above
-        the floor; the top of the grid where none did."""
-        crossed = self.passes > 0
+    def lowest_crossing_m(self, min_passes: int = 1) -> np.ndarray:
+        """(nx, nz): the bottom of the lowest band `min_passes` rays crossed in each plan
+        cell, above the floor; the top of the grid where none did."""
+        crossed = self.passes >= min_passes
         nb = self.shape[2]
         lowest = np.where(crossed.any(axis=2), np.argmax(crossed, axis=2), nb)
         return self.params.min_height_m + lowest * self.params.band_m
