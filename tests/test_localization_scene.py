@@ -234,7 +234,11 @@ def _motion_blurred(data: bytes, length: int, theta: float) -> bytes:
 
 def test_motion_blurred_queries_are_placed_right_or_not_at_all(loc_small_bundle, queries):
     """Strong motion blur: the guided second look (docs/localization.md) places photos the
-    candidates and direct matching cannot, and neither way gives a wrong answer."""
+    candidates and direct matching cannot, and neither way gives a wrong answer. Every
+    positive query blurred 25 px along 4 directions: on three builds of the map, plain
+    placed 15-18 of the 60 and guided 36-37 (18-22 by the guided pass), at most 0.23 m
+    off. With 9 photos the gain was 0 or 1 photo, depending on the build: the same photos
+    triangulate a little differently from one build to the next, and the test was flaky."""
     from dataclasses import replace
 
     from pipeline.localization.guided import GuidedOptions
@@ -243,7 +247,8 @@ def test_motion_blurred_queries_are_placed_right_or_not_at_all(loc_small_bundle,
     blurred = [
         (q, _motion_blurred(q["bytes"], 25, rng.uniform(0, np.pi)))
         for q in queries
-        if q["positive"] and q["variant"] in ("novel", "mapping", "lighting")
+        if q["positive"]
+        for _ in range(4)
     ]
     plain_cfg = LocalizerConfig(workers=2, guided=GuidedOptions(enabled=False))
     results = {}
@@ -265,8 +270,8 @@ def test_motion_blurred_queries_are_placed_right_or_not_at_all(loc_small_bundle,
                 used += bool(a["diagnostics"].get("guided"))
         results[label] = (found, used)
     print(len(blurred), results)
-    assert results["guided"][0] >= results["plain"][0] + 1
-    assert results["guided"][1] >= 1
+    assert results["guided"][0] >= results["plain"][0] + 8
+    assert results["guided"][1] >= 8
 
 
 def test_a_server_fetches_the_live_map_and_the_database_only_for_an_old_index(
