@@ -3,6 +3,7 @@
     maps/{map}/versions/{NNNN}/...        one bundle (pipeline/mapbundle.py), manifest last
     maps/{map}/claims/{NNNN}              who claimed version NNNN (written before it)
     maps/{map}/CURRENT                    the current version id, moved by compare-and-set
+    maps/{map}/history/{us}-{id}.json     an operator making a version current (rollback)
     maps/{map}/LOCK                       the lease of the job working on the map
     maps/{map}/photos/{photoset}/{name}   every photo of every accepted photo set
     maps/{map}/photosets/{photoset}/...   a set's manifest.json (its job message), gcp.csv
@@ -87,6 +88,7 @@ class Keys:
     claims = property(lambda self: self.prefix + "claims/")
     photos = property(lambda self: self.prefix + "photos/")
     pois = property(lambda self: self.prefix + "pois.json")
+    history = property(lambda self: self.prefix + "history/")
 
     def version(self, version: str) -> str:
         return f"{self.versions}{version}"
@@ -180,6 +182,42 @@ def move_current(store: ObjectStore, map_id: str, version: str, expected: str | 
         if store.put_if(key, version.encode(), tag):
             return
         # Someone wrote CURRENT between the read and the write: look again.
+
+
+def make_current(store: ObjectStore, map_id: str, version: str, by: str = "") -> dict[str, Any]:
+    """An operator's choice: CURRENT := `version`, an earlier (rollback) or a later complete
+    version, whatever CURRENT names now; the record of it, also kept under history/. The
+    caller holds the map's lease (MapLock), so no job publishes meanwhile; a job that
+    started from the version CURRENT named before learns it (CurrentMoved) instead of
+    undoing the choice. A later grow starts from the version made current."""
+    if version not in versions(store, map_id):
+        raise NotFound(f"map {map_id!r} has no complete version {version!r}")
+    k = Keys(map_id)
+    while True:
+        try:
+            raw, tag = store.get_tagged(k.current)
+            before = raw.decode().strip() or None
+        except NotFound:
+            before, tag = None, None
+        if store.put_if(k.current, version.encode(), tag):
+            break
+    at = time.time()
+    event = {"action": "make_current", "version": version, "previous": before, "at": at, "by": by}
+    name = f"{int(at * 1e6):017d}-{uuid.uuid4().hex[:8]}.json"  # listed in time order
+    store.put_bytes(k.history + name, json.dumps(event).encode())
+    return event
+
+
+def history(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
+    """Every `make_current` record of the map, oldest first."""
+    prefix = Keys(map_id).history
+    out = []
+    for key in sorted(store.list(prefix)):
+        try:
+            out.append(json.loads(store.get_bytes(key)))
+        except (NotFound, ValueError):
+            continue  # deleted meanwhile, or unreadable: not part of the record
+    return out
 
 
 def publish(

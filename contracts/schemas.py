@@ -125,6 +125,18 @@ class MapVersionPublic(BaseModel):
     summary: dict[str, Any] = {}
 
 
+class MakeCurrent(BaseModel):
+    """POST /v1/maps/{map}/current: the version to make current (rollback), "0001" or 1."""
+
+    version: str | int
+
+    def version_id(self) -> str:
+        v = str(self.version).strip()
+        if not v.isdigit() or len(v) > 8:
+            raise ValueError(f"version {self.version!r} is not a version number")
+        return f"{int(v):04d}"
+
+
 class LocalizationStats(BaseModel):
     """Counters of /localize answers for one map; no photo is kept."""
 
@@ -148,6 +160,9 @@ class MapPublic(BaseModel):
     photos_uploaded: int = 0
     photosets: list[str] = []
     localization: LocalizationStats = LocalizationStats()
+    # Operators' choices of the current version (rollbacks), oldest first: each with
+    # "version", "previous", "at" (Unix time) and "by".
+    history: list[dict[str, Any]] = []
 
 
 class MapList(BaseModel):

@@ -470,3 +470,22 @@ def svc_unknown_map(svc_stack, svc_built_map, tmp_path_factory) -> dict:
         store.put_bytes(f"maps/{map_id}/photos/" + key[len(src) :], store.get_bytes(key))
     mapstore.publish(store, map_id, d)
     return {"map": map_id, "unknown": unknown, "floorplan": fp}
+
+
+@pytest.fixture(scope="session")
+def svc_versioned_map(svc_stack, svc_built_map, tmp_path_factory):
+    """A factory: the small map published twice under a new map id (with its photos), for
+    the rollback tests; returns (map id, [v1, v2]) with v2 current."""
+    from contracts import mapstore
+
+    store = svc_stack.store()
+    d = tmp_path_factory.mktemp("versioned-map") / "bundle"
+    mapstore.fetch(store, svc_built_map["map_id"], None, d)
+    src = f"maps/{svc_built_map['map_id']}/photos/"
+
+    def make(map_id: str) -> tuple[str, list[str]]:
+        for key in store.list(src):  # the instruction photos come from the map's uploads
+            store.put_bytes(f"maps/{map_id}/photos/" + key[len(src) :], store.get_bytes(key))
+        return map_id, [mapstore.publish(store, map_id, d) for _ in range(2)]
+
+    return make

@@ -181,3 +181,37 @@ def test_dashboard_asks_for_the_operator_token(browser, svc_stack):
     page.wait_for_selector("tr[data-job]", timeout=30_000)
     page.screenshot(path=ARTIFACTS / "dashboard_signin.png", full_page=True)
     page.close()
+
+
+def test_dashboard_makes_an_earlier_version_current(browser, svc_stack, svc_versioned_map):
+    """Rollback from the map page: each version that is not current has a "make current"
+    button; after the operator confirms, the list marks it current and says who was
+    current before."""
+    map_id, (v1, v2) = svc_versioned_map("small-rollback-dashboard")
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    asked = []
+
+    def accept(d):
+        asked.append(d.message)
+        d.accept()
+
+    page.on("dialog", accept)
+    page.goto(f"{svc_stack.base_url}/dashboard/maps/{map_id}{_signed_in(svc_stack)}")
+    page.wait_for_selector("#versionlist")
+    assert "(current)" in page.inner_text(f"#versionlist tr[data-version='{v2}']")
+    assert page.locator(f"button.make-current[data-version='{v2}']").count() == 0
+    page.click(f"button.make-current[data-version='{v1}']")
+    page.wait_for_selector("#history", timeout=20_000)
+    assert len(asked) == 1 and f"version {v1}" in asked[0]
+    assert f"version {v1} made current (was {v2})" in page.inner_text("#history")
+    page.wait_for_function(
+        f"() => document.querySelector(\"#versionlist tr[data-version='{v1}']\")"
+        ".textContent.includes('(current)')",
+        timeout=20_000,
+    )
+    assert page.locator(f"button.make-current[data-version='{v2}']").count() == 1
+    m = httpx.get(f"{svc_stack.base_url}/v1/maps/{map_id}", headers=svc_stack.operator_headers)
+    assert m.json()["current_version"] == v1
+    page.locator("#versions").screenshot(path=ARTIFACTS / "dashboard_rollback.png")
+    page.screenshot(path=ARTIFACTS / "dashboard_rollback_page.png", full_page=True)
+    page.close()

@@ -92,6 +92,30 @@ def test_current_moves_only_from_the_expected_version(store, tmp_path):
         mapstore.publish(store, "lib", _bundle(tmp_path / "d", "d"), expected=None)
 
 
+def test_an_operator_makes_an_earlier_version_current_again(store, tmp_path):
+    """Rollback: CURRENT goes back to v1 and the choice is recorded; a job that started from
+    v2 learns CURRENT moved instead of undoing it; a later publish moves on from v1."""
+    v1 = mapstore.publish(store, "lib", _bundle(tmp_path / "a", "a"), expected=None)
+    v2 = mapstore.publish(store, "lib", _bundle(tmp_path / "b", "b"), expected=v1)
+    event = mapstore.make_current(store, "lib", v1, by="operator")
+    assert mapstore.current(store, "lib") == v1
+    assert (event["version"], event["previous"], event["by"]) == (v1, v2, "operator")
+    with pytest.raises(mapstore.CurrentMoved):
+        mapstore.publish(store, "lib", _bundle(tmp_path / "c", "c"), expected=v2)
+    assert mapstore.current(store, "lib") == v1
+    with pytest.raises(NotFound):  # only a complete version can be made current
+        mapstore.make_current(store, "lib", "0099")
+    mapstore.make_current(store, "lib", v2)  # forward again is a choice too
+    assert [(h["version"], h["previous"]) for h in mapstore.history(store, "lib")] == [
+        (v1, v2),
+        (v2, v1),
+    ]
+    v4 = mapstore.publish(store, "lib", _bundle(tmp_path / "d", "d"), expected=v2)
+    assert mapstore.current(store, "lib") == v4
+    mapstore.delete_map(store, "lib")
+    assert mapstore.history(store, "lib") == []
+
+
 def test_a_live_fetch_leaves_out_what_only_grow_reads_until_asked(store, tmp_path):
     b = _bundle(tmp_path / "b", "b")
     assert set(mapstore.GROW_ONLY) == {mapbundle.DATABASE, mapbundle.RETRIEVAL}

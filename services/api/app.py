@@ -23,6 +23,7 @@ from contracts.queue import QueueUnavailable
 from contracts.schemas import (
     JobList,
     JobPublic,
+    MakeCurrent,
     MapList,
     MapPublic,
     MapVersionPublic,
@@ -34,7 +35,7 @@ from contracts.schemas import (
     PoiPublic,
 )
 from contracts.settings import get_settings
-from contracts.storage import StorageError
+from contracts.storage import NotFound, StorageError
 from pipeline.exif import shrink_photo
 from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services import maps as mapdata
@@ -363,7 +364,43 @@ def get_map(
         photos_uploaded=len(photos),
         photosets=sorted({mapstore.photoset_of(k) for k in photos}),
         localization=loc.get(map_id),
+        history=mapstore.history(store, map_id),
     )
+
+
+@router.post(
+    "/maps/{map_id}/current",
+    response_model=MapPublic,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 409: {}, 422: {}},
+)
+def make_current(
+    map_id: MapIdDep, body: MakeCurrent, store: StoreDep, versions: VersionsDep, loc: LocStatsDep
+) -> MapPublic:
+    """Make an earlier (or a later) complete version current again: a rollback. Refused
+    with 409 while a job holds the map (it would publish over the choice); the servers
+    answer from the chosen version within their poll interval, and a later grow starts
+    from it."""
+    try:
+        version = body.version_id()
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    if not map_exists(store, map_id):
+        raise HTTPException(status_code=404, detail=f"no map {map_id!r}")
+    lock = mapstore.MapLock(store, map_id, f"rollback-{uuid.uuid4().hex[:8]}", what="rollback",
+                            lease_s=30.0)  # fmt: skip
+    try:
+        lock.acquire()
+    except mapstore.MapBusy as busy:
+        raise HTTPException(status_code=409, detail=str(busy)) from None
+    try:
+        event = mapstore.make_current(store, map_id, version, by="operator")
+    except NotFound as exc:
+        raise HTTPException(status_code=404, detail=str(exc)) from None
+    finally:
+        lock.release()
+    log.info("map %s: version %s made current (was %s)", map_id, version, event["previous"])
+    return get_map(map_id, store, versions, loc)
 
 
 @router.get("/maps/{map_id}/pois", response_model=PoiList, dependencies=[Public])
