@@ -208,6 +208,20 @@ def make_current(store: ObjectStore, map_id: str, version: str, by: str = "") ->
     return event
 
 
+def parent(store: ObjectStore, map_id: str, version: str) -> str | None:
+    """The version `version` came from (its manifest's "parent"); for versions published
+    before manifests named it, the complete version numbered just below it; None for the
+    first."""
+    try:
+        manifest = json.loads(version_file(store, map_id, version, MANIFEST))
+    except (NotFound, ValueError):
+        manifest = {}
+    if "parent" in manifest:
+        return manifest["parent"]
+    earlier = [v for v in versions(store, map_id) if int(v) < int(version)]
+    return earlier[-1] if earlier else None
+
+
 def history(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
     """Every `make_current` record of the map, oldest first."""
     prefix = Keys(map_id).history
@@ -237,13 +251,16 @@ def publish(
         manifest = json.loads((bundle_dir / MANIFEST).read_text())
     except FileNotFoundError:
         raise ValueError(f"{bundle_dir} is not a map bundle (no {MANIFEST})") from None
+    # The version this one came from (what it grew, or what it replaces), for the history:
+    # what each version added and retired is told against it (pipeline/changes.py).
+    parent = expected if expected != ANY else current(store, map_id)
     version = claim_version(store, map_id, owner or f"publish-{uuid.uuid4().hex[:8]}")
     vprefix = Keys(map_id).version(version)
     for p in sorted(bundle_dir.rglob("*")):
         rel = p.relative_to(bundle_dir).as_posix()
         if p.is_file() and rel != MANIFEST:
             store.put_file(f"{vprefix}/{rel}", p)
-    manifest = {**manifest, "map_id": map_id, "version": version}
+    manifest = {**manifest, "map_id": map_id, "version": version, "parent": parent}
     store.put_bytes(f"{vprefix}/{MANIFEST}", json.dumps(manifest, indent=2).encode())
     move_current(store, map_id, version, expected)
     return version

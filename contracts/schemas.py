@@ -123,6 +123,12 @@ class MapVersionPublic(BaseModel):
     version: str
     current: bool
     summary: dict[str, Any] = {}
+    # The version it came from (grown from, or replaced) and what it changed against it, in
+    # numbers: photos_added, photos_retired, obstacles_added, obstacles_removed,
+    # obstacle_m2_added, obstacle_m2_removed. The names and footprints:
+    # GET /v1/maps/{map}/versions/{version}/changes.
+    parent: str | None = None
+    changes: dict[str, Any] = {}
 
 
 class MakeCurrent(BaseModel):

@@ -36,6 +36,49 @@ def summary(store: ObjectStore, map_id: str, version: str) -> dict[str, Any]:
         return {}
 
 
+# (map, version, the manifest's creation time) -> what it changed: versions never change,
+# and the creation time tells a map deleted and built again under its id apart.
+_changes: dict[tuple[str, str, str], dict[str, Any]] = {}
+_changes_lock = threading.Lock()
+_CHANGES_KEPT = 256
+
+
+def version_changes(store: ObjectStore, map_id: str, version: str) -> dict[str, Any]:
+    """What `version` added and retired against the version it came from
+    (pipeline/changes.py), with the obstacles' geometries; NotFound when it is not a
+    complete version."""
+    from pipeline.changes import version_changes as diff
+    from pipeline.navigation.meshfile import FLOORPLAN
+
+    mb = mapbundle_module()
+    manifest = json.loads(mapstore.version_file(store, map_id, version, mb.MANIFEST))
+    key = (map_id, version, str(manifest.get("created_utc")))
+    with _changes_lock:
+        if key in _changes:
+            return _changes[key]
+    parent = mapstore.parent(store, map_id, version)
+
+    def read(v: str | None, name: str) -> Any:
+        if v is None:
+            return None
+        try:
+            return json.loads(mapstore.version_file(store, map_id, v, name))
+        except (NotFound, ValueError):
+            return None
+
+    out = {
+        "version": version,
+        "parent": parent,
+        **diff(read(parent, mb.PHOTOS), read(version, mb.PHOTOS) or [],
+               read(parent, FLOORPLAN), read(version, FLOORPLAN), geometry=True),
+    }  # fmt: skip
+    with _changes_lock:
+        if len(_changes) >= _CHANGES_KEPT:
+            _changes.pop(next(iter(_changes)))
+        _changes[key] = out
+    return out
+
+
 def photo_keys(store: ObjectStore, map_id: str) -> list[str]:
     return mapstore.photo_keys(store, map_id)
 

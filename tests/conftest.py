@@ -475,17 +475,47 @@ def svc_unknown_map(svc_stack, svc_built_map, tmp_path_factory) -> dict:
 @pytest.fixture(scope="session")
 def svc_versioned_map(svc_stack, svc_built_map, tmp_path_factory):
     """A factory: the small map published twice under a new map id (with its photos), for
-    the rollback tests; returns (map id, [v1, v2]) with v2 current."""
+    the rollback and history tests; returns (map id, [v1, v2]) with v2 current. v1's
+    bundle says its last 3 photos were not registered and has no largest obstacle in its
+    floor plan, so v2 added 3 photos and 1 obstacle footprint (`make.added` says which)."""
+    import json
+
+    from shapely.geometry import shape
+    from shapely.ops import unary_union
+
     from contracts import mapstore
+    from pipeline import mapbundle
+    from pipeline.navigation.meshfile import FLOORPLAN
 
     store = svc_stack.store()
-    d = tmp_path_factory.mktemp("versioned-map") / "bundle"
-    mapstore.fetch(store, svc_built_map["map_id"], None, d)
+    d = tmp_path_factory.mktemp("versioned-map")
+    full, less = d / "v2", d / "v1"
+    mapstore.fetch(store, svc_built_map["map_id"], None, full)
+    shutil.copytree(full, less)
+    photos = json.loads((less / mapbundle.PHOTOS).read_text())
+    reg = [p for p in photos if p["state"] == "registered"]
+    for p in reg[-3:]:
+        p["state"] = "unregistered"
+    (less / mapbundle.PHOTOS).write_text(json.dumps(photos))
+    fp = json.loads((less / FLOORPLAN).read_text())
+    obs = [f for f in fp["features"] if f["properties"]["kind"] == "obstacle"]
+
+    def own(f):  # what of an obstacle's footprint no other obstacle covers
+        others = unary_union([shape(o["geometry"]) for o in obs if o is not f])
+        return shape(f["geometry"]).difference(others).area
+
+    largest = max(obs, key=own)
+    fp["features"].remove(largest)
+    (less / FLOORPLAN).write_text(json.dumps(fp))
+    added = {"photos": sorted(p["name"] for p in reg[-3:]), "obstacle_m2": own(largest)}
     src = f"maps/{svc_built_map['map_id']}/photos/"
 
     def make(map_id: str) -> tuple[str, list[str]]:
         for key in store.list(src):  # the instruction photos come from the map's uploads
             store.put_bytes(f"maps/{map_id}/photos/" + key[len(src) :], store.get_bytes(key))
-        return map_id, [mapstore.publish(store, map_id, d) for _ in range(2)]
+        v1 = mapstore.publish(store, map_id, less)
+        return map_id, [v1, mapstore.publish(store, map_id, full, expected=v1)]
+
+    make.added = added
 
     return make

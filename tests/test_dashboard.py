@@ -198,18 +198,28 @@ def test_dashboard_makes_an_earlier_version_current(browser, svc_stack, svc_vers
     page.on("dialog", accept)
     page.goto(f"{svc_stack.base_url}/dashboard/maps/{map_id}{_signed_in(svc_stack)}")
     page.wait_for_selector("#versionlist")
-    assert "(current)" in page.inner_text(f"#versionlist tr[data-version='{v2}']")
+    row = page.inner_text(f"#versionlist tbody[data-version='{v2}']")
+    assert "(current)" in row and f"from {v1}: +3 / −0 photos, +1 / −0 obstacles" in row, row
+    # The top view shows what v2 changed against v1: its 3 added photos' cameras ringed,
+    # the obstacle it added filled green.
+    page.wait_for_function("() => document.getElementById('changes').textContent.length > 0")
+    assert page.get_attribute("#topview", "data-changes-photos") == "3"
+    assert page.get_attribute("#topview", "data-changes-obstacles") == "1/0"
+    assert f"Version {v2} against {v1}: 3 photos added" in page.inner_text("#changes")
+    page.locator("#topview").screenshot(path=ARTIFACTS / "dashboard_version_changes.png")
     assert page.locator(f"button.make-current[data-version='{v2}']").count() == 0
     page.click(f"button.make-current[data-version='{v1}']")
     page.wait_for_selector("#history", timeout=20_000)
     assert len(asked) == 1 and f"version {v1}" in asked[0]
     assert f"version {v1} made current (was {v2})" in page.inner_text("#history")
     page.wait_for_function(
-        f"() => document.querySelector(\"#versionlist tr[data-version='{v1}']\")"
+        f"() => document.querySelector(\"#versionlist tbody[data-version='{v1}']\")"
         ".textContent.includes('(current)')",
         timeout=20_000,
     )
     assert page.locator(f"button.make-current[data-version='{v2}']").count() == 1
+    # v1 came from nothing: the top view (redrawn for it) shows no changes.
+    page.wait_for_function("() => document.getElementById('changes').textContent === ''")
     m = httpx.get(f"{svc_stack.base_url}/v1/maps/{map_id}", headers=svc_stack.operator_headers)
     assert m.json()["current_version"] == v1
     page.locator("#versions").screenshot(path=ARTIFACTS / "dashboard_rollback.png")

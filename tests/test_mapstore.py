@@ -112,6 +112,11 @@ def test_an_operator_makes_an_earlier_version_current_again(store, tmp_path):
     ]
     v4 = mapstore.publish(store, "lib", _bundle(tmp_path / "d", "d"), expected=v2)
     assert mapstore.current(store, "lib") == v4
+    v5 = mapstore.publish(store, "lib", _bundle(tmp_path / "e", "e"))  # a build: replaces v4
+    # Each version names the one it came from (its history is told against it), the one
+    # left behind by CurrentMoved too.
+    parents = {v: mapstore.parent(store, "lib", v) for v in mapstore.versions(store, "lib")}
+    assert parents == {v1: None, v2: v1, "0003": v2, v4: v2, v5: v4}
     mapstore.delete_map(store, "lib")
     assert mapstore.history(store, "lib") == []
 

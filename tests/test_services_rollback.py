@@ -34,6 +34,30 @@ def test_rollback_serves_the_earlier_version(svc_stack, svc_versioned_map, small
             return r.json()
 
         assert localize()["map_version"] == v2
+        # Each version says what it added and retired against the one it came from.
+        added = svc_versioned_map.added
+        m = c.get(f"/v1/maps/{map_id}", headers=svc_stack.upload_headers).json()
+        by_v = {v["version"]: v for v in m["versions"]}
+        assert by_v[v2]["parent"] == v1 and by_v[v1]["parent"] is None
+        counts = by_v[v2]["changes"]
+        assert counts["obstacle_m2_added"] == pytest.approx(added["obstacle_m2"], abs=0.05)
+        assert counts == {
+            "photos_added": 3, "photos_retired": 0, "obstacles_added": 1,
+            "obstacles_removed": 0, "obstacle_m2_added": counts["obstacle_m2_added"],
+            "obstacle_m2_removed": 0,
+        }  # fmt: skip
+        # The first adds all it has (v1's photos.json has 3 fewer registered than stats say).
+        assert by_v[v1]["changes"]["photos_added"] == by_v[v2]["summary"]["photos_registered"] - 3
+        ch = c.get(f"/v1/maps/{map_id}/versions/{v2}/changes", headers=op).json()
+        assert ch["photos_added"] == added["photos"] and ch["photos_retired"] == []
+        (geom,) = ch["obstacles_added_geometry"]
+        assert shape(geom).area == pytest.approx(added["obstacle_m2"], abs=0.05)
+        assert ch == c.get(f"/v1/maps/{map_id}/versions/{int(v2)}/changes", headers=op).json()
+        for bad in ("0099", "x"):
+            r = c.get(f"/v1/maps/{map_id}/versions/{bad}/changes", headers=op)
+            assert r.status_code == 404 and bad in r.json()["detail"]
+        r = c.get(f"/v1/maps/{map_id}/versions/{v2}/changes")
+        assert r.status_code == 401
         url = f"/v1/maps/{map_id}/current"
         # Contributors cannot roll a map back; bad requests are a 4xx with the reason.
         assert (

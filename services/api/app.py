@@ -36,6 +36,7 @@ from contracts.schemas import (
 )
 from contracts.settings import get_settings
 from contracts.storage import NotFound, StorageError
+from pipeline.changes import counts as change_counts
 from pipeline.exif import shrink_photo
 from pipeline.imagecheck import PhotoRejected, inspect_photo
 from services import maps as mapdata
@@ -349,11 +350,16 @@ def get_map(
     current = mapdata.current_version(store, map_id)
     out = []
     for v in mapdata.version_ids(store, map_id):
+        try:
+            ch = mapdata.version_changes(store, map_id, v)
+        except NotFound:  # deleted meanwhile
+            continue
         out.append(
             MapVersionPublic(
-                version=v, current=v == current, summary=mapdata.summary(store, map_id, v)
+                version=v, current=v == current, summary=mapdata.summary(store, map_id, v),
+                parent=ch["parent"], changes=change_counts(ch),
             )
-        )
+        )  # fmt: skip
     photos = mapdata.photo_keys(store, map_id)
     stats = next((v.summary for v in out if v.current), {})
     return MapPublic(
@@ -366,6 +372,23 @@ def get_map(
         localization=loc.get(map_id),
         history=mapstore.history(store, map_id),
     )
+
+
+@router.get(
+    "/maps/{map_id}/versions/{version}/changes",
+    dependencies=[Contributor],
+    responses={401: {}, 403: {}, 404: {}},
+)
+def get_version_changes(map_id: MapIdDep, version: str, store: StoreDep) -> JSONResponse:
+    """What a version added and retired against the version it came from: photo names,
+    obstacle counts and areas, and the added and removed footprints as GeoJSON geometries
+    (x, z in metres)."""
+    try:
+        v = MakeCurrent(version=version).version_id()
+        return JSONResponse(mapdata.version_changes(store, map_id, v))
+    except (ValueError, NotFound):
+        detail = f"map {map_id!r} has no version {version!r}"
+        raise HTTPException(status_code=404, detail=detail) from None
 
 
 @router.post(
