@@ -21,6 +21,15 @@ def register(sub) -> None:
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")
     g.add_argument("--json", action="store_true", help="print the scene summary as JSON")
+    g.add_argument(
+        "--changed",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also render the room after K changes (furniture moved, removed or added, one "
+        "wall's posters replaced) into OUT/changed-K: photos of the changed area, queries "
+        "and ground truth of the new state",
+    )
     g.set_defaults(func=_generate)
     c = ss.add_parser(
         "contact-sheet", help="write a PNG of a few photos beside the true floor plan"
@@ -31,16 +40,32 @@ def register(sub) -> None:
 
 
 def _generate(args) -> int:
-    from pipeline.scene.generate import generate
+    from pathlib import Path
 
+    from indoornav.cli import UserError
+    from pipeline.scene.generate import generate, generate_changed
+
+    if args.changed < 0:
+        raise UserError("--changed needs a number of changes, 1 or more")
     meta = generate(args.out, seed=args.seed, size=args.size, workers=args.workers)
+    metas = [(args.out, meta)]
+    if args.changed:
+        out = Path(args.out) / f"changed-{args.changed}"
+        try:
+            changed = generate_changed(
+                out, seed=args.seed, size=args.size, changed=args.changed, workers=args.workers
+            )
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        metas.append((str(out), changed))
     if args.json:
-        print(json.dumps(meta))
+        print(json.dumps(meta if len(metas) == 1 else {**meta, "changed_state": metas[1][1]}))
     else:
-        c = meta["counts"]
-        print(
-            f"{args.out}: {c['images']} photos, {c['queries']} queries ({meta['scene']}, seed {meta['seed']})"
-        )
+        for where, m in metas:
+            c = m["counts"]
+            print(
+                f"{where}: {c['images']} photos, {c['queries']} queries ({m['scene']}, seed {m['seed']})"
+            )
     return 0
 
 

@@ -40,6 +40,16 @@ def draw_floorplan(
         if f["properties"]["kind"] == "obstacle":
             poly(f["geometry"]["coordinates"][0], (150, 150, 150), True)
     poly(boundary["geometry"]["coordinates"][0], (0, 0, 0), False)
+    # A changed state (pipeline/scene/change.py): where things were, in red; where they
+    # are now, outlined in green.
+    changes = (
+        json.loads((gt / "changes.json").read_text()) if (gt / "changes.json").exists() else []
+    )
+    for c in changes:
+        for key, color in (("before", (40, 40, 220)), ("after", (40, 160, 40))):
+            if c.get(key):
+                x0, z0, x1, z1 = c[key]
+                poly([(x0, z0), (x1, z0), (x1, z1), (x0, z1)], color, False)
     for im in images:
         pose = Pose.from_json(im["cam_from_world"])
         c, d = pose.center, pose.viewing_direction
@@ -78,7 +88,8 @@ def write_contact_sheet(
     images = json.loads((gt / "images.json").read_text())
     queries = json.loads((gt / "queries.json").read_text())
     picks = [images[int(i)] for i in np.linspace(0, len(images) - 1, n, endpoint=False)]
-    picks += [next(q for q in queries if q["variant"] == v) for v in ("lighting", "blur")]
+    for v in ("lighting", "blur"):  # a changed state has neither
+        picks += [q for q in queries if q["variant"] == v][:1]
     thumbs, highlight = [], {}
     for k, item in enumerate(picks):
         folder = "queries" if "variant" in item else "images"
@@ -95,6 +106,8 @@ def write_contact_sheet(
         if "variant" not in item:
             highlight[str(k + 1)] = (item["position"][0], item["position"][2], item["heading_deg"])
     cols = 4
+    while len(thumbs) % cols:  # a short last row is filled with white
+        thumbs.append(np.full_like(thumbs[0], 255))
     rows = [np.hstack(thumbs[i : i + cols]) for i in range(0, len(thumbs), cols)]
     grid = np.vstack(rows)
     plan = draw_floorplan(gt, highlight=highlight)

@@ -436,3 +436,97 @@ def generate(
     _write_json(meta_path, meta)  # last: its presence marks a complete render
     _log(f"scene: {len(shots)} photos and {len(queries)} queries in {timings['total']:.1f} s")
     return meta
+
+
+CHANGED_QUERIES = {"changed_area": 12, "elsewhere": 12}
+
+
+def generate_changed(
+    out: str | os.PathLike,
+    seed: int = 1,
+    size: str = "small",
+    changed: int = 2,
+    workers: int | None = None,
+) -> dict:
+    """The scene of `seed`/`size` after `changed` changes (pipeline/scene/change.py),
+    rendered into `out` (the changed state's directory, beside the scene's own): images/
+    (the contributor's photos of the changed area, in the new state), queries/ (positive
+    photos of the new state: near the change and elsewhere) and ground_truth/ (the new
+    state's floor plan, boxes and route cases, changes.json, images.json, queries.json,
+    scene.json last). An existing complete render is reused."""
+    from pipeline.scene.change import changed_scene, refresh_walk
+
+    out = Path(out)
+    meta_path = out / "ground_truth" / "scene.json"
+    key = (SCHEMA, GENERATOR, seed, size, changed)
+    if meta_path.exists():
+        meta = json.loads(meta_path.read_text())
+        if tuple(meta.get(k) for k in ("schema", "generator", "seed", "size", "changed")) == key:
+            _log(f"scene: reusing the changed render in {out}")
+            return meta
+    workers = workers or min(2, os.cpu_count() or 1)
+    t0 = time.perf_counter()
+    base, base_shots, _ = scene_and_walk(seed, size)
+    scene, changes = changed_scene(base, changed, seed)
+    rng = np.random.default_rng([seed, 18, changed, 1])
+    shots = refresh_walk(scene, changes, rng)
+    if not shots:
+        raise RuntimeError("no refresh photo could be placed around the changes")
+    queries: list[Query] = []
+    for variant, n in CHANGED_QUERIES.items():
+        bases = [s.pose for s in shots] if variant == "changed_area" else [
+            s.pose for s in base_shots
+        ]  # fmt: skip
+        while sum(q.variant == variant for q in queries) < n:
+            b = bases[int(rng.integers(len(bases)))]
+            pose = perturbed(scene, b, rng, 0.4, (3.0, 15.0))
+            if pose is not None:
+                name = f"q{len(queries):03d}_{variant}.jpg"
+                queries.append(Query(name, variant, True, pose, scene.name))
+    for d in ("images", "queries", "ground_truth"):
+        (out / d).mkdir(parents=True, exist_ok=True)
+    _RENDERERS["changed"] = Renderer(scene, seed)
+    _log(f"scene: rendering {len(shots)} photos of the changed area of {base.name} into {out}")
+    names = [f"r{i:03d}.jpg" for i in range(len(shots))]
+    jobs = [
+        ("changed", s.pose.R, s.pose.t, Lighting(), [seed, 18, 1, i], None)
+        for i, s in enumerate(shots)
+    ]
+    _render_all(jobs, [out / "images" / n for n in names], workers, _bar("refresh photos"))
+    qjobs = [
+        ("changed", q.pose.R, q.pose.t, Lighting(), [seed, 18, 2, i], None)
+        for i, q in enumerate(queries)
+    ]
+    _render_all(qjobs, [out / "queries" / q.name for q in queries], workers, _bar("query photos"))
+    _RENDERERS.clear()
+    gt = out / "ground_truth"
+    _write_json(gt / "images.json", [
+        {"name": n, **_pose_json(s.pose), "segment": s.segment}
+        for n, s in zip(names, shots, strict=True)
+    ])  # fmt: skip
+    _write_json(gt / "queries.json", [
+        {"name": q.name, "variant": q.variant, "positive": q.positive, "room": q.room,
+         **_pose_json(q.pose)} for q in queries
+    ])  # fmt: skip
+    _write_json(gt / "changes.json", changes)
+    _write_json(gt / "floorplan.geojson", floorplan_geojson(scene))
+    _write_json(gt / "boxes.json", [b.to_json() for b in scene.boxes])
+    _write_json(gt / "routes.json", route_cases(scene, ROUTE_COUNTS[size], rng))
+    from pipeline.scene.contact_sheet import write_contact_sheet
+
+    write_contact_sheet(out, out / "contact_sheet.png")
+    meta = {
+        "schema": SCHEMA,
+        "generator": GENERATOR,
+        "seed": seed,
+        "size": size,
+        "changed": changed,
+        "scene": scene.name,
+        "base_scene": base.name,
+        "changes": changes,
+        "counts": {"images": len(shots), "queries": len(queries)},
+        "timings_s": {"total": round(time.perf_counter() - t0, 2)},
+    }
+    _write_json(meta_path, meta)  # last: its presence marks a complete render
+    _log(f"scene: {len(shots)} refresh photos and {len(queries)} queries of {scene.name}")
+    return meta

@@ -41,6 +41,9 @@ class Box:
     faces: dict[str, str] = field(default_factory=dict)
     default: str = "plain"
     obstacle: bool = False
+    # Another look for the same box (0: the usual one): its textures are drawn again, as
+    # when a wall's posters are replaced (pipeline/scene/change.py).
+    variant: int = 0
 
     @property
     def footprint(self) -> Polygon:

@@ -131,7 +131,7 @@ class Renderer:
                 origin, u, v, w_m, h_m = face_frame(b, face)
                 n = np.array(NORMALS[face], float)
                 # Seeded per box label and face, not position: a moved chair keeps its look.
-                key = [seed, *b.label.encode(), fi]
+                key = [seed, *b.label.encode(), fi] + ([1000 + b.variant] if b.variant else [])
                 rng = np.random.default_rng(key)
                 if name in ("wall", "ceiling", "floor") or self._visible_face(b, face, scene):
                     img = _material(rng, name, b, face, w_m, h_m, scene)
