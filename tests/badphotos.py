@@ -10,19 +10,27 @@ import struct
 import zlib
 from functools import lru_cache
 
+import numpy as np
 from PIL import Image
 
 
+def _noise(w: int, h: int, seed: int) -> Image.Image:
+    """Grey Gaussian noise drawn from `seed`: the same bytes every run (PIL's effect_noise
+    draws from the C library's rand(), and a corrupt() of it was accepted 37 times in 300)."""
+    rng = np.random.default_rng(seed)
+    g = np.clip(rng.normal(128, 30 + seed % 50, (h, w)), 0, 255).astype(np.uint8)
+    return Image.fromarray(g).convert("RGB")
+
+
 def jpeg(w: int = 320, h: int = 240, seed: int = 0, quality: int = 85, exif: bytes = b"") -> bytes:
-    im = Image.effect_noise((w, h), 30 + seed % 50).convert("RGB")
     buf = io.BytesIO()
-    im.save(buf, "JPEG", quality=quality, exif=exif)
+    _noise(w, h, seed).save(buf, "JPEG", quality=quality, exif=exif)
     return buf.getvalue()
 
 
 def png(w: int = 320, h: int = 240, seed: int = 0) -> bytes:
     buf = io.BytesIO()
-    Image.effect_noise((w, h), 30 + seed % 50).convert("RGB").save(buf, "PNG")
+    _noise(w, h, seed).save(buf, "PNG")
     return buf.getvalue()
 
 
