@@ -32,7 +32,7 @@ def check_map_id(map_id: str) -> str:
 # --- jobs ------------------------------------------------------------------------------
 
 JobState = Literal["queued", "running", "succeeded", "failed"]
-JobKind = Literal["build", "grow", "navigation"]
+JobKind = Literal["build", "grow", "refresh", "navigation"]
 
 
 class JobPublic(BaseModel):
@@ -72,7 +72,7 @@ class PhotosetAccepted(BaseModel):
     job_id: str
     map_id: str
     photoset_id: str
-    mode: Literal["build", "grow"]
+    mode: Literal["build", "grow", "refresh"]
     photos: int
     job_url: str
     # Photos not taken (the rest of the set was), and what is odd about the photos
@@ -82,13 +82,14 @@ class PhotosetAccepted(BaseModel):
 
 
 class BuildJobMessage(BaseModel):
-    """A build or grow job: the photos are already in the store under `photo_keys`."""
+    """A build, grow or refresh job: the photos are already in the store under
+    `photo_keys`."""
 
     model_config = ConfigDict(extra="forbid")
 
     job_id: str
     map_id: str
-    mode: Literal["build", "grow"]
+    mode: Literal["build", "grow", "refresh"]
     photoset_id: str
     photo_keys: list[str] = Field(min_length=1)
     gcp_key: str | None = None
@@ -323,7 +324,7 @@ class UploadCommitCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mode: Literal["build", "grow"] = "build"
+    mode: Literal["build", "grow", "refresh"] = "build"
     gcp: str | None = Field(None, description="control points, CSV image,x,y,z")
 
 

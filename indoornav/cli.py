@@ -16,6 +16,7 @@ COMMANDS = [
     "scene",
     "build",
     "grow",
+    "refresh",
     "export",
     "demo",
     "localize",

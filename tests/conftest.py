@@ -157,6 +157,18 @@ def _scene(size: str, seed: int = 1) -> Path:
     return out
 
 
+@pytest.fixture(scope="module")
+def ray_running():
+    """One local Ray for every build of a test module (starting it costs seconds); left
+    running when something else started it."""
+    from pipeline import parallel
+
+    info = parallel.init()
+    yield info
+    if info.started_here:
+        parallel.shutdown()
+
+
 @pytest.fixture(scope="session")
 def small_scene() -> Path:
     """The small rendered scene (seed 1): images/, queries/, ground_truth/ (docs/scene.md)."""

@@ -19,7 +19,7 @@ import pytest
 
 from contracts import mapstore
 from contracts.storage import LocalStore
-from pipeline import mapbundle, parallel
+from pipeline import mapbundle
 from pipeline.mapping import BuildOptions, GrowError, build_map, grow_map
 from pipeline.mapping.georef import camera_centres, umeyama
 
@@ -33,15 +33,6 @@ TUM_CAMERA = "PINHOLE:535.4,539.2,320.1,247.6"
 
 HALF = 25  # photos of the small scene's walk in the first build
 BAD_GCP = "0012.jpg"
-
-
-@pytest.fixture(scope="module")
-def ray_running():
-    """One local Ray for every build of this module (starting it costs seconds)."""
-    info = parallel.init()
-    yield info
-    if info.started_here:
-        parallel.shutdown()
 
 
 def _link(src: Path, dst: Path) -> None:
@@ -198,6 +189,9 @@ def test_cli_build_and_export_on_the_tum_office(tmp_path):
     # bad input: a clear message and exit code 2
     r = _cli(["build", str(tmp_path / "none"), "--map", "office"], env)
     assert r.returncode == 2 and "not found" in r.stderr
+    for cmd in ("grow", "refresh"):  # onto a map that was never built
+        r = _cli([cmd, "never-built", str(TUM)], env)
+        assert r.returncode == 2 and "no published version (build it first)" in r.stderr
 
 
 def _gallery_truth() -> tuple[list[tuple[str, Path]], dict[str, np.ndarray]]:

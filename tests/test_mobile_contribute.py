@@ -206,8 +206,9 @@ def test_commit_queues_one_job_of_the_stored_photos(inproc_app, tmp_path, monkey
         assert r.status_code == 400, r.text
         for name in reversed(photos):  # sent in any order: the set is in name order
             assert _put(c, s, name, photos[name]).status_code == 201
-        r = c.post(f"{s['upload_url']}/commit", json={"mode": "grow"}, headers=UP)
-        assert r.status_code == 409 and "no published version" in r.json()["detail"]
+        for mode in ("grow", "refresh"):
+            r = c.post(f"{s['upload_url']}/commit", json={"mode": mode}, headers=UP)
+            assert r.status_code == 409 and f"no published version to {mode}" in r.json()["detail"]
         bad_gcp = {"mode": "build", "gcp": "name,x\n"}
         r = c.post(f"{s['upload_url']}/commit", json=bad_gcp, headers=UP)
         assert r.status_code == 400 and "image,x,y,z" in r.json()["detail"]

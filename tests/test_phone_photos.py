@@ -181,16 +181,6 @@ def _phone_copy(src: bytes, orientation: int | None, phone2: bool, fmt: str = "J
 
 
 @pytest.fixture(scope="module")
-def ray_running():
-    from pipeline import parallel
-
-    info = parallel.init()
-    yield info
-    if info.started_here:
-        parallel.shutdown()
-
-
-@pytest.fixture(scope="module")
 def phone_set(small_scene, tmp_path_factory) -> dict:
     """The small scene's 46 photos as a set from two phones: odd ones from the second
     phone, every third one stored sideways or upside down with its Orientation tag, two

@@ -23,7 +23,6 @@ from contracts import photos as cphotos
 from contracts.photos import StoreConfig, StorePhoto, store_for
 from contracts.settings import Settings
 from contracts.storage import LocalStore, S3Store
-from pipeline import parallel
 from pipeline.mapping.build import resolve_photos, stage_images
 from pipeline.mapping.features import FeatureOptions, extract_features
 
@@ -38,14 +37,6 @@ def s3_config(s3_endpoint) -> StoreConfig:
         Settings(store="s3", s3_endpoint=s3_endpoint, s3_access_key="test",
                  s3_secret_key=SECRET, s3_bucket=BUCKET)
     )  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def ray_running():
-    info = parallel.init()
-    yield info
-    if info.started_here:
-        parallel.shutdown()
 
 
 def test_a_store_photo_pickles_small_and_keeps_its_secret_out_of_repr(s3_config, tmp_path):

@@ -100,8 +100,10 @@ def test_refresh_photos_look_at_what_changed_from_free_space(size, seed):
 
 
 @pytest.fixture(scope="module")
-def changed_small(tmp_path_factory):
-    out = tmp_path_factory.mktemp("changed") / "changed-2"
+def changed_small(small_scene):
+    """Beside the small scene (data/scenes/small-1/changed-2), where tests/test_refresh.py
+    reuses it: about a minute to render on 2 cores."""
+    out = small_scene / "changed-2"
     return out, generate_changed(out, seed=1, size="small", changed=2)
 
 

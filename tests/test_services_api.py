@@ -46,8 +46,11 @@ def test_upload_refuses_bad_input(svc_stack, api):
     assert r.status_code == 400 and "image,x,y,z" in r.json()["detail"]
     r = svc_stack.upload("m1", ok, gcp=b"image,x,y,z\na.jpg,1,two,3\n")
     assert r.status_code == 400 and "line 2" in r.json()["detail"]
-    r = svc_stack.upload("never-built", ok, mode="grow")
-    assert r.status_code == 409 and "mode=build" in r.json()["detail"]
+    for mode in ("grow", "refresh"):  # both start from a published version
+        r = svc_stack.upload("never-built", ok, mode=mode)
+        assert r.status_code == 409 and f"to {mode}: upload with mode=build" in r.json()["detail"]
+    r = svc_stack.upload("never-built", ok, mode="rebuild")
+    assert r.status_code == 422
     r = api.post("/v1/maps/m1/photosets", data={"mode": "build"})
     assert r.status_code == 415  # a form without files: not multipart/form-data
     r = api.post("/v1/maps/m1/photosets", files={"mode": (None, "build")})

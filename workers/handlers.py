@@ -343,7 +343,7 @@ def _run_build_locked(
         }
         # A build replaces the map (CURRENT moves unless a newer version is current);
         # a grow must land on the version it grew, or grow again.
-        expected = summary.get("grown_from") if msg.mode == "grow" else mapstore.ANY
+        expected = summary.get("grown_from") if msg.mode != "build" else mapstore.ANY
         try:
             result = _publish(store, msg.map_id, bundle, ctx, result, expected)
         except mapstore.CurrentMoved as moved:
@@ -422,7 +422,10 @@ def _build(mapping, photos, gcp, bundle, ctx, options) -> dict[str, Any]:
 
 
 def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx, options) -> dict[str, Any]:
+    """Grow, or refresh (msg.mode): the current version with the new photos."""
+    from pipeline.mapbundle import REPORT
     from pipeline.mapping.grow import GrowOptions
+    from pipeline.mapping.refresh import RefreshOptions, refresh_map
 
     base_version = mapstore.current(store, msg.map_id)
     if base_version is None:
@@ -432,16 +435,32 @@ def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx, options) -> dict[
         shutil.rmtree(base, ignore_errors=True)
         mapstore.fetch(store, msg.map_id, base_version, base)
         _marker(work, f"fetch-{base_version}").touch()
-    ctx.stage("grow", 0.1, f"growing version {base_version} with {len(photos)} photos")
+    verb = {"grow": "growing", "refresh": "refreshing"}[msg.mode]
+    ctx.stage(msg.mode, 0.1, f"{verb} version {base_version} with {len(photos)} photos")
     grow_options = GrowOptions() if options is None else replace(GrowOptions(), build=options)
+    progress = StageProgress(ctx, msg.mode, 0.1, 0.8)
     try:
-        summary = mapping.grow_map(
-            base, photos, bundle, gcp=gcp, options=grow_options,
-            progress=StageProgress(ctx, "grow", 0.1, 0.8),
-        )  # fmt: skip
+        if msg.mode == "refresh":
+            summary = refresh_map(base, photos, bundle, gcp=gcp, progress=progress,
+                                  options=RefreshOptions(grow=grow_options))  # fmt: skip
+        else:
+            summary = mapping.grow_map(
+                base, photos, bundle, gcp=gcp, options=grow_options, progress=progress
+            )
     except ValueError as exc:  # GrowError, GCPError
-        raise JobFailed(f"grow failed: {exc}") from exc
-    return {"grown_from": base_version, **_summary_dict(summary)}
+        raise JobFailed(f"{msg.mode} failed: {exc}") from exc
+    out = {"grown_from": base_version, **_summary_dict(summary)}
+    if msg.mode == "refresh":
+        change = json.loads((bundle / REPORT).read_text()).get("change") or {}
+        # Where each retired point was stays in the bundle's report.json, not in the job.
+        out["change"] = {k: v for k, v in change.items() if k != "retired_xyz"}
+        ctx.log(
+            f"refresh: {change.get('points_retired', 0)} of {change.get('points_old', 0)} old "
+            f"points and {len(change.get('photos_retired', {}))} photos retired as contradicted"
+        )
+        for name, why in change.get("photos_retired", {}).items():
+            ctx.log(f"refresh retired {name}: {why}")
+    return out
 
 
 def run_navigation(

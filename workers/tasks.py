@@ -23,6 +23,7 @@ from contracts.queue import (
     TASK_BUILD,
     TASK_GROW,
     TASK_NAVIGATION,
+    TASK_REFRESH,
     JobRecords,
     QueueUnavailable,
 )
@@ -89,6 +90,10 @@ def register(app: Celery) -> None:
 
     @app.task(name=TASK_GROW, bind=True, acks_late=True, max_retries=None)
     def grow_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
+        _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
+
+    @app.task(name=TASK_REFRESH, bind=True, acks_late=True, max_retries=None)
+    def refresh_map(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
         _run(self, message, BuildJobMessage, handlers.run_build, failures, waited)
 
     @app.task(name=TASK_NAVIGATION, bind=True, acks_late=True, max_retries=None)

@@ -128,7 +128,7 @@ def run_job(mode: str, map_id: str, args, wait_s: float = 3600.0) -> dict:
     options = build_options(args)
     settings = get_settings()
     store = open_store(settings)
-    if mode == "grow" and mapstore.current(store, map_id) is None:
+    if mode in ("grow", "refresh") and mapstore.current(store, map_id) is None:
         raise UserError(f"map {map_id!r} has no published version (build it first)")
     try:
         photos = resolve_photos(args.photos_dir)
@@ -171,6 +171,15 @@ def print_summary(summary: dict, as_json: bool) -> None:
         print(f"  failed: {f['name']}: {f['reason']}")
     for w in s["warnings"]:
         print(f"  warning: {w}")
+    ch = s.get("change")
+    if ch:
+        print(
+            f"  refresh: {ch['points_retired']} of {ch['points_old']} old points retired "
+            f"(the new photos looked at {ch['points_looked_at']} and never saw them), "
+            f"{len(ch['photos_retired'])} photo(s) retired"
+        )
+        for name, why in ch["photos_retired"].items():
+            print(f"  retired: {name}: {why}")
 
 
 def checked_inputs(args) -> str:

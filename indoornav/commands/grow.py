@@ -8,16 +8,21 @@ from __future__ import annotations
 from indoornav.commands.build import add_build_options, checked_inputs, print_summary, run_job
 
 
-def register(sub) -> None:
-    p = sub.add_parser("grow", help="add a photo set to an existing map")
+def register_onto_map(sub, mode: str, help: str, photos_help: str) -> None:
+    """A command that runs job `mode` (grow, refresh) on an existing map with new photos."""
+    p = sub.add_parser(mode, help=help)
     p.add_argument("map_id", help="map id")
-    p.add_argument("photos_dir", help="directory of new photos")
+    p.add_argument("photos_dir", help=photos_help)
     p.add_argument("--gcp", default=None, help="ground control points CSV for the new photos")
     add_build_options(p)
-    p.set_defaults(func=_grow)
+
+    def run(args) -> int:
+        map_id = checked_inputs(args)
+        print_summary(run_job(mode, map_id, args), args.json)
+        return 0
+
+    p.set_defaults(func=run)
 
 
-def _grow(args) -> int:
-    map_id = checked_inputs(args)
-    print_summary(run_job("grow", map_id, args), args.json)
-    return 0
+def register(sub) -> None:
+    register_onto_map(sub, "grow", "add a photo set to an existing map", "directory of new photos")

@@ -142,7 +142,7 @@ class ReportPart(Protocol):
 class BundleContents:
     """Everything a bundle holds besides its database (written in the workspace already)."""
 
-    kind: str  # "build" | "grow"
+    kind: str  # "build" | "grow" | "refresh"
     models: list  # the mapper's models (pycolmap.Reconstruction), the map first, geo-referenced
     georef: GeorefResult
     camera_groups: dict[tuple, int]  # EXIF group -> camera id (database.add_images)
@@ -157,6 +157,7 @@ class BundleContents:
     options: BuildOptions
     warnings: list[str]  # write_bundle may add its own
     timer: Timer  # the stages so far; write_bundle adds "bundle" and "localization_index"
+    retired: dict[str, str] = field(default_factory=dict)  # refresh: photo -> why it left
 
 
 def write_bundle(contents: BundleContents, ws: Workspace) -> BuildSummary:
@@ -210,16 +211,20 @@ def _write_map_files(c: BundleContents, ws: Workspace) -> list[dict]:
     ws.close_database()  # before the localisation index opens it, and before the rename
     _write_json(tmp / mapbundle.CAMERAS, cams)
     states = {
-        n: "failed" if n in c.failed else "registered" if n in reg else "unregistered"
+        n: "failed" if n in c.failed else "registered" if n in reg
+        else "retired" if n in c.retired else "unregistered"
         for n in c.photos
-    }
+    }  # fmt: skip
     unregistered = [
         PhotoFailure(n, "unregistered: no model could place it")
         for n in c.photos
         if states[n] == "unregistered"
     ]
     failures = [f.to_json() for f in c.failures + unregistered]
-    _write_json(tmp / mapbundle.PHOTOS, [{"name": n, "state": states[n]} for n in c.photos])
+    _write_json(tmp / mapbundle.PHOTOS, [
+        {"name": n, "state": states[n], **({"reason": c.retired[n]} if states[n] == "retired" else {})}
+        for n in c.photos
+    ])  # fmt: skip
     _write_json(tmp / mapbundle.FAILURES, failures)
     if c.gcp:
         shutil.copyfile(c.gcp, tmp / mapbundle.GCP)

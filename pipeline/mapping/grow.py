@@ -21,10 +21,11 @@ from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -73,6 +74,9 @@ from pipeline.mapping.merge import MergeReport
 from pipeline.mapping.pairs import retrieval_pairs, windowed_pairs
 from pipeline.mapping.retrieval import RetrievalIndex
 
+# refresh: (model in the map's frame, new photo names) -> (retired photos, report)
+RetireFn = Callable[[Any, set[str]], tuple[dict[str, str], dict]]
+
 
 class GrowError(BuildError):
     """The new photo set cannot be added (does not connect, or names clash)."""
@@ -97,9 +101,10 @@ class GrowReport:
     pairs_new_new: int
     new_photos_linked: int  # new photos with a strong verified pair to a map photo
     merge: MergeReport | None
+    change: dict | None = None  # refresh: what change detection found and retired
 
     def to_json(self) -> dict:
-        return {
+        out = {
             "grown_from": self.grown_from,
             "photos_new": self.photos_new,
             "pairs_new_map": self.pairs_new_map,
@@ -107,6 +112,9 @@ class GrowReport:
             "new_photos_linked": self.new_photos_linked,
             "merge": self.merge.to_json() if self.merge else None,
         }
+        if self.change is not None:
+            out["change"] = self.change
+        return out
 
 
 def _old_features(db, names_ids: list[tuple[str, int]]) -> list[ImageFeatures]:
@@ -134,9 +142,14 @@ def grow_map(
     gcp: str | os.PathLike | None = None,
     options: GrowOptions | None = None,
     progress: ProgressFn | None = None,
+    *,
+    retire: RetireFn | None = None,
 ) -> BuildSummary:
     """Write a new bundle in `out_dir`: the map of `bundle_dir` plus the new photos (as
-    build_map takes them). `bundle_dir` is only read."""
+    build_map takes them). `bundle_dir` is only read. `retire` (refresh): called with the
+    model in the map's frame and the new photos' names, takes out of the model what the
+    new photos contradict and returns (the retired photos with their reasons, its report
+    for report.json)."""
     options = options or GrowOptions()
     bo = options.build
     bundle = mapbundle.load(bundle_dir)
@@ -165,8 +178,19 @@ def grow_map(
             warnings: list[str] = []
             with timer.stage("georeferencing"):
                 geo = _back_to_map_frame(models[0], old_centres, bundle, new_gcps, bo, warnings)
+            # Photos an earlier refresh retired stay retired (they are in no model).
+            retired = {p["name"]: p.get("reason", "retired") for p in bundle.photos
+                       if p.get("state") == "retired"}  # fmt: skip
+            change = None
+            if retire is not None:
+                with timer.stage("change_detection"):
+                    now_retired, change = retire(models[0], {n for n, _ in items})
+                retired.update(now_retired)
+            report = _grow_report(bundle, len(items), joint, len(linked), merge)
+            report.change = change
             contents = BundleContents(
-                kind="grow",
+                kind="grow" if retire is None else "refresh",
+                retired=retired,
                 models=models,
                 georef=geo,
                 camera_groups=groups,
@@ -176,7 +200,7 @@ def grow_map(
                 retrieval=_grown_index(sims.index, new),
                 pairs_matched=len(joint.pairs),
                 pairs_verified=verified,
-                report=_grow_report(bundle, len(items), joint, len(linked), merge),
+                report=report,
                 gcp=_combined_gcp_csv(bundle, new_gcps, ws.work),
                 options=bo,
                 warnings=warnings,

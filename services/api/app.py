@@ -237,7 +237,7 @@ def upload_photoset(
     settings: SettingsDep,
     photos: Annotated[list[UploadFile], File(description="the photos, in capture order")],
     gcp: Annotated[UploadFile | None, File(description="CSV image,x,y,z")] = None,
-    mode: Annotated[Literal["build", "grow"], Form()] = "build",
+    mode: Annotated[Literal["build", "grow", "refresh"], Form()] = "build",
 ) -> JSONResponse:
     """Store a photo set durably, then queue a build or grow job for it.
 
@@ -246,10 +246,10 @@ def upload_photoset(
     with its reason and status in `refused`, and the rest of the set is taken; when no
     photo is left the answer is that 4xx, and nothing is stored."""
     _check_set(photos)
-    if mode == "grow" and mapstore.current(store, map_id) is None:
+    if mode in ("grow", "refresh") and mapstore.current(store, map_id) is None:
         raise HTTPException(
             status_code=409,
-            detail=f"map {map_id!r} has no published version to grow: upload with mode=build",
+            detail=f"map {map_id!r} has no published version to {mode}: upload with mode=build",
         )
     gcp_bytes = _read_gcp(gcp, settings.max_body_bytes) if gcp is not None else None
     good, refused, notes = _checked_photos(photos, settings)

@@ -357,10 +357,11 @@ def commit_upload(
                 detail=f"upload {upload_id} is being committed: ask again in a moment",
                 headers={"Retry-After": "5"},
             )
-    if body.mode == "grow" and mapstore.current(store, map_id) is None:
+    if body.mode in ("grow", "refresh") and mapstore.current(store, map_id) is None:
         raise HTTPException(
             status_code=409,
-            detail=f"map {map_id!r} has no published version to grow: commit with mode=build",
+            detail=f"map {map_id!r} has no published version to {body.mode}: "
+            "commit with mode=build",
         )
     gcp = body.gcp.encode() if body.gcp is not None else None
     if gcp is not None:
