@@ -119,6 +119,16 @@ class GuidedOptions:
     # blurred photos this pass exists for, 5.6-25 (4 is the geometric middle of the gap).
     decoy_shift_radii: float = 5.0
     chance_factor: float = 4.0
+    # A guided pose is accepted only when well determined: its inliers leave the camera
+    # centre a formal spread (largest standard deviation at `sigma_px` of image noise) of
+    # at most `max_sigma_m`, and it stands within `max_moved_m` of the tentative pose.
+    # On the small scene's blurred queries the formal spread was 0.001-0.05 m and the
+    # real error up to 8 times that (0.25 m at 0.033); the guided pose moved up to 0.29 m
+    # from the tentative one on right answers. One build of that map gave a 1.03 m wrong
+    # answer (a novel view, whose right answers were 0.01-0.42 m off over six builds).
+    sigma_px: float = 2.0
+    max_sigma_m: float = 0.06
+    max_moved_m: float = 0.4
 
 
 def decoys(R: np.ndarray, t: np.ndarray, yaw_rad: float) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -42,6 +42,7 @@ from pipeline.localization.pose import (
     PoseResult,
     best_pose,
     camera_hypotheses,
+    centre_sigma_m,
     estimate_pose,
     sanity_reason,
 )
@@ -309,6 +310,21 @@ class Localizer:
             return False, {
                 "reason": f"guided: {res.inliers} inliers at ratio {res.inlier_ratio:.2f}, "
                 f"{need} needed ({chance} by chance)",
+                "inliers": res.inliers,
+            }
+        # Well determined, or "not found": the inliers must pin the camera's centre down
+        # (a formal 2 px spread leaves it within `max_sigma_m`), and the pose from the
+        # guided matches must stand where the tentative pose stood (the two are the same
+        # evidence, looked at twice).
+        sigma = centre_sigma_m(
+            res, st.points[runs[0][0].point_idx], g.sigma_px * max(feats.scale, 1.0)
+        )
+        moved = float(np.linalg.norm(res.pose.center - tent.pose.center))
+        diag["guided_sigma_m"], diag["guided_moved_m"] = round(sigma, 3), round(moved, 3)
+        if sigma > g.max_sigma_m or moved > g.max_moved_m:
+            return False, {
+                "reason": f"guided: pose not well determined (centre spread {sigma:.2f} m, "
+                f"{moved:.2f} m from the tentative pose)",
                 "inliers": res.inliers,
             }
         bad = sanity_reason(res.pose, st.bounds, cfg.pose)

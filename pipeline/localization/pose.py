@@ -290,3 +290,39 @@ def sanity_reason(pose: Pose, bounds: dict, opts: PoseOptions) -> str | None:
     if not (y_lo <= c[1] <= y_hi):
         return f"implausible camera height ({c[1]:.2f} m)"
     return None
+
+
+def centre_sigma_m(res: PoseResult, points3D: np.ndarray, sigma_px: float) -> float:
+    """How well the inliers determine where the camera stands: the largest standard
+    deviation (m) of its centre when each inlier's image position carries `sigma_px` of
+    noise, with the rotation free (the centre's block of (J^T J)^-1, J the Jacobian of the
+    inliers' projections in the pose's own camera). inf when they do not determine it."""
+    m = res.inlier_mask
+    X, cam = np.asarray(points3D, float)[m], res.camera
+    if cam is None or len(X) < 4:
+        return float("inf")
+    R0, C0 = res.pose.R, res.pose.center
+
+    def project(p: np.ndarray) -> np.ndarray:
+        w = p[:3]
+        th = float(np.linalg.norm(w))
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        dR = np.eye(3) if th < 1e-12 else (
+            np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+        )  # fmt: skip
+        Xc = (X - (C0 + p[3:])) @ (dR @ R0).T
+        if (Xc[:, 2] <= 1e-6).any():
+            return np.full(2 * len(X), np.nan)
+        return np.asarray(cam.img_from_cam(Xc), float).reshape(-1)
+
+    base = project(np.zeros(6))
+    steps = [1e-5] * 3 + [1e-4] * 3
+    J = np.stack([(project(np.eye(6)[k] * h) - base) / h for k, h in enumerate(steps)], axis=1)
+    if not np.isfinite(J).all():
+        return float("inf")
+    try:
+        cov = np.linalg.inv(J.T @ J) * sigma_px**2
+    except np.linalg.LinAlgError:
+        return float("inf")
+    ev = np.linalg.eigvalsh(cov[3:, 3:])
+    return float(np.sqrt(max(ev.max(), 0.0)))
