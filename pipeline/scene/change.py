@@ -19,7 +19,7 @@ import math
 from dataclasses import replace
 
 import numpy as np
-from shapely.geometry import Point, box
+from shapely.geometry import Point
 from shapely.ops import unary_union
 
 from pipeline.geometry import look_pose
@@ -199,11 +199,4 @@ def _away_from(scene: Scene, x: float, z: float) -> bool:
     return scene.room.buffer(-0.45).contains(Point(x, z))
 
 
-def change_area(changes: list[dict], margin: float = 2.5):
-    """The plan-view area the refresh photos look at: each changed footprint grown by
-    `margin` (what the new photos can confirm or contradict)."""
-    parts = [box(*c[k]).buffer(margin) for c in changes for k in ("before", "after") if c.get(k)]
-    return unary_union(parts)
-
-
-__all__ = ["changed_scene", "refresh_walk", "groups", "change_area", "changed_places"]
+__all__ = ["changed_scene", "refresh_walk", "groups", "changed_places"]
