@@ -132,7 +132,7 @@ def test_write_bundle_writes_every_file_of_the_format(tmp_path):
     assert cam["group"] == {
         "width": W, "height": H, "make": "Acme", "model": "One", "focal_length_35mm": None,
     }  # fmt: skip
-    assert b.retrieval().names == ["a.jpg", "b.jpg"]  # registered photos only
+    assert b.retrieval().names == ["a.jpg", "b.jpg", "c.jpg"]  # all but the failed (and retired)
     assert b.gcp_path.read_text().startswith("image,x,y,z\na.jpg")
     assert b.stats == {
         "photos_given": 4, "photos_registered": 2, "points": 3,

@@ -97,7 +97,7 @@ def test_build_reports_the_corrupt_and_the_unrelated_photo(half_map):
     assert set(b.report["timings_s"]) >= {"features", "matching", "mapping", "total"}
     states = {p["name"]: p["state"] for p in b.photos}
     assert states["0010b.jpg"] == "failed" and states["0000.jpg"] == "registered"
-    assert len(b.retrieval().names) == HALF
+    assert b.retrieval().names == [p["name"] for p in b.photos if p["state"] != "failed"]
     try:
         import pipeline.localization.index  # noqa: F401
     except ImportError:

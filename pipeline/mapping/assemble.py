@@ -142,14 +142,14 @@ class ReportPart(Protocol):
 class BundleContents:
     """Everything a bundle holds besides its database (written in the workspace already)."""
 
-    kind: str  # "build" | "grow" | "refresh"
+    kind: str  # "build" | "grow" | "refresh" | "merge"
     models: list  # the mapper's models (pycolmap.Reconstruction), the map first, geo-referenced
     georef: GeorefResult
     camera_groups: dict[tuple, int]  # EXIF group -> camera id (database.add_images)
     photos: list[str]  # every photo given, in capture order
     failed: set[str]  # of those, the ones that never reached the mapper
     failures: list[PhotoFailure]  # their reasons (unregistered photos are added on writing)
-    retrieval: RetrievalIndex  # every photo's vector; only the registered ones are kept
+    retrieval: RetrievalIndex  # every photo's vector; kept: those the map may still place
     pairs_matched: int
     pairs_verified: int
     report: ReportPart
@@ -203,7 +203,12 @@ def _write_map_files(c: BundleContents, ws: Workspace) -> list[dict]:
     write_model(rec, tmp / mapbundle.MODEL_DIR)
     reg = registered_names(rec)
     r = c.retrieval
-    keep = [k for k, n in enumerate(r.names) if n in reg]
+    # The registered photos and those no model placed yet: a grow matches its new photos
+    # with both, so that photos taken in between pull a fragmented map together. Every
+    # second photo of full-1's first 120 (21 of 60 placed, 7 fragments) grown with the
+    # rest: 53 of 120 in 11 fragments with the registered ones alone, 120 of 120 in one
+    # with both (issue 18). Retired and failed photos are left out.
+    keep = [k for k, n in enumerate(r.names) if n not in c.retired and n not in c.failed]
     RetrievalIndex(r.words, [r.names[k] for k in keep], r.vectors[keep]).save(
         tmp / mapbundle.RETRIEVAL
     )
