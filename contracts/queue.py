@@ -31,11 +31,13 @@ TASK_BUILD = "indoornav.build_map"
 TASK_GROW = "indoornav.grow_map"
 TASK_REFRESH = "indoornav.refresh_map"
 TASK_NAVIGATION = "indoornav.build_navigation"
+TASK_MERGE = "indoornav.merge_maps"
 TASK_FOR_KIND: dict[str, str] = {
     "build": TASK_BUILD,
     "grow": TASK_GROW,
     "refresh": TASK_REFRESH,
     "navigation": TASK_NAVIGATION,
+    "merge": TASK_MERGE,
 }
 
 _PREFIX = "indoornav"

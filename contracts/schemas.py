@@ -32,7 +32,7 @@ def check_map_id(map_id: str) -> str:
 # --- jobs ------------------------------------------------------------------------------
 
 JobState = Literal["queued", "running", "succeeded", "failed"]
-JobKind = Literal["build", "grow", "refresh", "navigation"]
+JobKind = Literal["build", "grow", "refresh", "navigation", "merge"]
 
 
 class JobPublic(BaseModel):
@@ -115,6 +115,44 @@ class NavigationJobMessage(BaseModel):
     @classmethod
     def _map_id(cls, v: str) -> str:
         return check_map_id(v)
+
+
+class MergeCreate(BaseModel):
+    """POST /v1/maps/{map}/merge: the two maps to merge into the new map {map}."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    maps: list[str] = Field(min_length=2, max_length=2)
+
+    @field_validator("maps")
+    @classmethod
+    def _maps(cls, v: list[str]) -> list[str]:
+        for m in v:
+            check_map_id(m)
+        if v[0] == v[1]:
+            raise ValueError("a map cannot be merged with itself")
+        return v
+
+
+class MergeJobMessage(BaseModel):
+    """Merge the current versions of two maps (`sources`: the first gives the frame) into
+    map `map_id`, which has no version yet."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    job_id: str
+    map_id: str
+    sources: list[str] = Field(min_length=2, max_length=2)
+
+    @field_validator("map_id")
+    @classmethod
+    def _map_id(cls, v: str) -> str:
+        return check_map_id(v)
+
+    @field_validator("sources")
+    @classmethod
+    def _sources(cls, v: list[str]) -> list[str]:
+        return [check_map_id(m) for m in v]
 
 
 # --- maps ------------------------------------------------------------------------------

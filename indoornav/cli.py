@@ -17,6 +17,7 @@ COMMANDS = [
     "build",
     "grow",
     "refresh",
+    "merge",
     "export",
     "demo",
     "localize",

@@ -190,3 +190,13 @@ def test_implausible_exif_focal_length_is_no_prior():
     for bad in (65535, 0, 1.0):
         f, prior = focal_prior(ExifCamera(800, 600, focal_length_35mm=bad))
         assert not prior and f == pytest.approx(1.2 * 800)
+
+
+def test_merge_renames_the_second_maps_names_the_first_uses():
+    from pipeline.mapping.merge_maps import merged_names
+
+    assert merged_names(["a.jpg", "b.jpg"], ["c.jpg"], "b-") == {}
+    assert merged_names(["a.jpg", "b.jpg"], ["b.jpg", "c.jpg"], "b-") == {"b.jpg": "b-b.jpg"}
+    # the new name is free in both maps
+    got = merged_names(["x.jpg", "b-x.jpg"], ["x.jpg", "b-2-x.jpg"], "b-")
+    assert got == {"x.jpg": "b-3-x.jpg"}

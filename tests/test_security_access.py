@@ -49,6 +49,7 @@ TABLE = [
     ("POST", "/v1/jobs/{job}/cancel", None, (401, 401, 403, "ok")),
     ("POST", "/v1/jobs/{job}/retry", None, (401, 401, 403, "ok")),
     ("POST", "/v1/maps/m/navigation", None, (401, 401, 403, "ok")),
+    ("POST", "/v1/maps/m/merge", "merge", (401, 401, 403, "ok")),
     ("POST", "/v1/maps/m/pois", "poi", (401, 401, 403, "ok")),
     ("DELETE", "/v1/maps/m", None, (401, 401, 403, "ok")),
     ("GET", "/v1/maps/m/qa/topview", None, (401, 401, 403, "ok")),
@@ -68,6 +69,8 @@ def _call(c, method, path, body, headers, job):
         kw["files"] = [("photos", ("a.jpg", bp.jpeg(), "image/jpeg"))]
     elif body == "image":
         kw["files"] = {"image": ("q.jpg", bp.jpeg(), "image/jpeg")}
+    elif body == "merge":
+        kw["json"] = {"maps": ["a", "b"]}
     elif body == "poi":
         kw["json"] = {"id": "p", "name": "P", "position": [0, 0, 0]}
     elif body == "route":

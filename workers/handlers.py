@@ -33,7 +33,7 @@ from typing import Any
 from contracts import mapstore
 from contracts.photos import StoreConfig, StorePhoto
 from contracts.queue import JobRecords
-from contracts.schemas import BuildJobMessage, NavigationJobMessage
+from contracts.schemas import BuildJobMessage, MergeJobMessage, NavigationJobMessage
 from contracts.settings import Settings
 from contracts.storage import LocalStore, ObjectStore, open_store
 
@@ -461,6 +461,126 @@ def _grow(mapping, store, photos, gcp, bundle, work, msg, ctx, options) -> dict[
         for name, why in change.get("photos_retired", {}).items():
             ctx.log(f"refresh retired {name}: {why}")
     return out
+
+
+def run_merge(
+    msg: MergeJobMessage,
+    ctx: JobContext,
+    settings: Settings,
+    *,
+    options: Any = None,
+    wait_s: float = 0.0,
+) -> dict[str, Any]:
+    """Merge the current versions of two maps into a new map (pipeline/mapping/
+    merge_maps.py): the first map's photos and frame, the second's photos grown into it.
+    `options`: pipeline.mapping.BuildOptions (the defaults when None)."""
+    store = open_store(settings)
+    ctx.check_cancelled("starting")
+    done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+    if done is None:
+        with map_lease(store, msg.map_id, ctx, "merge job", wait_s):
+            done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+            if done is None:
+                return _run_merge_locked(msg, ctx, settings, store, options)
+    ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
+    ctx.records.succeed(ctx.job_id, done)
+    return done
+
+
+def _run_merge_locked(
+    msg: MergeJobMessage, ctx: JobContext, settings: Settings, store: ObjectStore, options: Any
+) -> dict[str, Any]:
+    from pipeline.mapping.grow import GrowOptions
+    from pipeline.mapping.merge_maps import MergeError, MergeOptions, merge_maps, merged_names
+
+    attempt = ctx.records.start(ctx.job_id)
+    a_id, b_id = msg.sources
+    ctx.log(f"attempt {attempt}: merge of maps {a_id} and {b_id} into {msg.map_id}")
+    if msg.map_id in (a_id, b_id):
+        raise JobFailed(f"merge into a new map: {msg.map_id!r} is one of the maps merged")
+    if mapstore.current(store, msg.map_id) is not None:
+        raise JobFailed(f"map {msg.map_id!r} exists already: merge into a new map id")
+    work = settings.scratch / "jobs" / ctx.job_id
+    bundles, versions = {}, {}
+    for i, m in enumerate((a_id, b_id)):
+        v = mapstore.current(store, m)
+        if v is None:
+            raise JobFailed(f"map {m!r} has no published version to merge")
+        versions[m], bundles[m] = v, work / f"{m}-{v}"
+        if not _marker(work, f"fetch-{m}-{v}").exists():
+            shutil.rmtree(bundles[m], ignore_errors=True)
+            ctx.stage("fetch", 0.02 + 0.03 * i, f"fetching {m} version {v}")
+            mapstore.fetch(store, m, v, bundles[m])
+            _marker(work, f"fetch-{m}-{v}").touch()
+
+    def kept(m: str) -> list[str]:  # the version's photos, less those a refresh retired
+        rows = json.loads((bundles[m] / "photos.json").read_text())
+        return [r["name"] for r in rows if r.get("state") != "retired"]
+
+    names_a, names_b = kept(a_id), kept(b_id)
+    mopts = (
+        MergeOptions()
+        if options is None
+        else MergeOptions(grow=replace(GrowOptions(), build=options))
+    )
+    renamed = merged_names(names_a, names_b, mopts.rename_prefix)
+    # Both maps' photos go into the new map as one photo set (route instruction photos
+    # and later grows read them there); copying again on a retry overwrites the same keys.
+    k = mapstore.Keys(msg.map_id)
+    photoset = f"merge-{ctx.job_id[:12]}"
+    copied: list[str] = []
+    photos_b: list[StorePhoto] = []
+    config = StoreConfig.from_settings(settings)
+    total = len(names_a) + len(names_b)
+    report = ctx.span("copy", 0.05, 0.1)
+    for src, names in ((a_id, names_a), (b_id, names_b)):
+        index = mapstore.photo_index(store, src)
+        for name in names:
+            if name not in index:
+                ctx.log(f"{src}: photo {name} is not in the store; left out")
+                continue
+            final = renamed.get(name, name) if src == b_id else name
+            key = k.photo(photoset, final)
+            store.put_bytes(key, store.get_bytes(index[name]))
+            copied.append(key)
+            if src == b_id:
+                photos_b.append(StorePhoto(name, key, config))  # named as in map b
+            report(len(copied) / total)
+    for old, new in renamed.items():
+        ctx.log(f"{b_id}: photo {old} joins as {new} (the name is taken in {a_id})")
+    bundle = work / "bundle"
+    done_build = _marker(work, "build")
+    if done_build.exists():
+        summary = json.loads(done_build.read_text())
+    else:
+        shutil.rmtree(bundle, ignore_errors=True)
+        ctx.stage("merge", 0.1, f"growing {len(photos_b)} photos of {b_id} into {a_id}")
+        try:
+            s, merge = merge_maps(bundles[a_id], bundles[b_id], photos_b, bundle, mopts,
+                                  progress=StageProgress(ctx, "merge", 0.1, 0.8))  # fmt: skip
+        except ValueError as exc:  # MergeError, GCPError
+            mapstore.forget(store, copied)
+            reason = str(exc) if isinstance(exc, MergeError) else f"merge failed: {exc}"
+            raise JobFailed(f"merge refused: {reason}") from exc
+        summary = {"merged_from": {a_id: versions[a_id], b_id: versions[b_id]},
+                   "merge": merge.to_json(), **_summary_dict(s)}  # fmt: skip
+        done_build.write_text(json.dumps(summary, default=str))
+    ctx.log(
+        f"merge: {summary['merge']['joined_b']} of {summary['merge']['registered_b']} "
+        f"registered photos of {b_id} joined {a_id}; {summary.get('photos_registered')}/"
+        f"{summary.get('photos_given')} photos in the map, {summary.get('fragments')} fragment(s), "
+        f"metric={summary.get('metric')}"
+    )
+    nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
+    result = {"mode": "merge", "sources": list(msg.sources), "summary": summary,
+              "navigation": nav}  # fmt: skip
+    try:
+        result = _publish(store, msg.map_id, bundle, ctx, result, expected=None)
+    except mapstore.CurrentMoved as moved:
+        raise JobFailed(f"map {msg.map_id!r} got a version while merging: {moved}") from None
+    ctx.records.succeed(ctx.job_id, result)
+    shutil.rmtree(work, ignore_errors=True)
+    return result
 
 
 def run_navigation(

@@ -22,12 +22,13 @@ from contracts.mapstore import MapBusy
 from contracts.queue import (
     TASK_BUILD,
     TASK_GROW,
+    TASK_MERGE,
     TASK_NAVIGATION,
     TASK_REFRESH,
     JobRecords,
     QueueUnavailable,
 )
-from contracts.schemas import BuildJobMessage, NavigationJobMessage
+from contracts.schemas import BuildJobMessage, MergeJobMessage, NavigationJobMessage
 from contracts.settings import get_settings
 from contracts.storage import StorageError
 from workers import handlers
@@ -101,3 +102,7 @@ def register(app: Celery) -> None:
         self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False
     ):
         _run(self, message, NavigationJobMessage, handlers.run_navigation, failures, waited)
+
+    @app.task(name=TASK_MERGE, bind=True, acks_late=True, max_retries=None)
+    def merge_maps(self: Task, message: dict[str, Any], failures: int = 0, waited: bool = False):
+        _run(self, message, MergeJobMessage, handlers.run_merge, failures, waited)

@@ -144,12 +144,14 @@ def grow_map(
     progress: ProgressFn | None = None,
     *,
     retire: RetireFn | None = None,
+    kind: str | None = None,
 ) -> BuildSummary:
     """Write a new bundle in `out_dir`: the map of `bundle_dir` plus the new photos (as
     build_map takes them). `bundle_dir` is only read. `retire` (refresh): called with the
     model in the map's frame and the new photos' names, takes out of the model what the
     new photos contradict and returns (the retired photos with their reasons, its report
-    for report.json)."""
+    for report.json). `kind`: what the version's manifest calls it (default "grow", or
+    "refresh" with `retire`; merge_maps.py says "merge")."""
     options = options or GrowOptions()
     bo = options.build
     bundle = mapbundle.load(bundle_dir)
@@ -189,7 +191,7 @@ def grow_map(
             report = _grow_report(bundle, len(items), joint, len(linked), merge)
             report.change = change
             contents = BundleContents(
-                kind="grow" if retire is None else "refresh",
+                kind=kind or ("grow" if retire is None else "refresh"),
                 retired=retired,
                 models=models,
                 georef=geo,
@@ -272,7 +274,9 @@ def _joint_photos(
     options: GrowOptions,
 ) -> _Joint:
     """The map photos worth matching with the new ones (cross pairs), and every pair:
-    new-map and new-new (windowed + retrieval, as a build); never map-map."""
+    new-map and new-new (windowed + retrieval, as a build); never map-map. Map photos no
+    model placed yet are partners too (the map's retrieval index keeps them), so photos
+    taken in between can pull a fragmented map together."""
     id_by_name = {im.name: im.image_id for im in db.read_all_images()}
     col = {n: k for k, n in enumerate(sims.index.names)}
     cross = {

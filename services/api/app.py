@@ -27,6 +27,8 @@ from contracts.schemas import (
     MapList,
     MapPublic,
     MapVersionPublic,
+    MergeCreate,
+    MergeJobMessage,
     NavigationJobMessage,
     PhotoRefused,
     PhotosetAccepted,
@@ -302,6 +304,39 @@ def rebuild_navigation(map_id: MapIdDep, store: StoreDep, queue: QueueDep) -> JS
     msg = NavigationJobMessage(job_id=job_id, map_id=map_id)
     try:
         queue.submit("navigation", map_id, msg, job_id=job_id)
+    except QueueUnavailable as exc:
+        raise HTTPException(status_code=503, detail=str(exc)) from None
+    return JSONResponse(
+        status_code=202, content={"job_id": job_id, "job_url": f"/v1/jobs/{job_id}"}
+    )
+
+
+@router.post(
+    "/maps/{map_id}/merge",
+    status_code=202,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}, 409: {}, 422: {}, 503: {}},
+)
+def merge_maps(
+    map_id: MapIdDep, body: MergeCreate, store: StoreDep, queue: QueueDep
+) -> JSONResponse:
+    """Merge two maps built apart into the new map {map_id}: the second map's photos join
+    the first map's model and frame, both maps' GCPs are kept, navigation is rebuilt. The
+    job fails with the reason when the maps share no overlap (or too little of it)."""
+    if map_id in body.maps:
+        raise HTTPException(status_code=422, detail="merge into a new map id, not one of the two")
+    for m in body.maps:
+        if mapstore.current(store, m) is None:
+            raise HTTPException(status_code=404, detail=f"map {m!r} has no published version")
+    # A map with a version or photos is someone's map; a refused merge leaves neither.
+    if mapstore.current(store, map_id) is not None or mapstore.photo_keys(store, map_id):
+        raise HTTPException(
+            status_code=409, detail=f"map {map_id!r} exists already: merge into a new map id"
+        )
+    job_id = uuid.uuid4().hex
+    msg = MergeJobMessage(job_id=job_id, map_id=map_id, sources=body.maps)
+    try:
+        queue.submit("merge", map_id, msg, job_id=job_id)
     except QueueUnavailable as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return JSONResponse(
