@@ -444,7 +444,9 @@ def _back_to_map_frame(
         T = Similarity(1.0, np.eye(3), np.zeros(3))
         warnings.append("fewer than 3 old photos kept their registration: frame not restored")
     old_geo = bundle.report.get("georeferencing", {})
-    if new_gcps:
+    # New GCPs, or a map that was not metric while it has GCPs (too few of their photos
+    # were placed: a sparse first upload), are applied now; a metric map keeps its frame.
+    if new_gcps or (not bundle.metric and bundle.gcp_path):
         old = read_gcp_csv(bundle.gcp_path) if bundle.gcp_path else []
         names = {g.name for g in new_gcps}
         return georeference(rec, [g for g in old if g.name not in names] + new_gcps, options.georef)
