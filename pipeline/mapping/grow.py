@@ -162,6 +162,7 @@ def grow_map(
     with workspace(out_dir, "indoornav-grow-") as ws:
         shutil.copyfile(bundle.database_path, ws.db_path)
         ws.open_database()
+        _forget_retired_pairs(ws.db, {p["name"] for p in bundle.photos if p["state"] == "retired"})
         old_rec = bundle.reconstruction()
         old_centres = camera_centres(old_rec)
         with parallel.session():
@@ -211,6 +212,27 @@ def grow_map(
             summary = write_bundle(contents, ws)
             summary.registered_new = len(registered_names(models[0]) & {f.name for f in new})
             return summary
+
+
+def _forget_retired_pairs(db, retired: set[str]) -> int:
+    """Retired photos stay retired: their pairs leave the working database, so that no
+    mapper places them again (their matches to the photos they were retired beside would
+    bring the old state back; before this every retired photo of a refreshed map was
+    registered again by the next grow). Returns how many pairs went."""
+    import pycolmap
+
+    ids = {im.image_id for im in db.read_all_images() if im.name in retired}
+    if not ids:
+        return 0
+    pairs = {pycolmap.pair_id_to_image_pair(p)
+             for p in db.read_two_view_geometries()[0] + db.read_all_matches()[0]}  # fmt: skip
+    pairs = {(a, b) for a, b in pairs if a in ids or b in ids}
+    for a, b in pairs:
+        if db.exists_two_view_geometry(a, b):
+            db.delete_two_view_geometry(a, b)
+        if db.exists_matches(a, b):
+            db.delete_matches(a, b)
+    return len(pairs)
 
 
 def _refuse_known_names(bundle: mapbundle.MapBundle, items: list[tuple[str, Photo]]) -> None:
