@@ -113,3 +113,28 @@ def test_the_refreshed_map_routes_and_localises_in_the_new_state(maps, changed):
                 est, gt = Pose.from_json(a["cam_from_world"]), Pose.from_json(q["cam_from_world"])
                 placed += float(np.linalg.norm(est.center - gt.center)) < 0.5
     assert placed >= 22, placed  # measured 24 of 24 (the old map: 22)
+
+
+def test_a_second_refresh_keeps_what_the_first_retired(maps, small_scene, tmp_path):
+    """Another visit to the changed area: what the first refresh retired stays retired
+    (before, the next grow's mapper placed every such photo again), and old photos the
+    new ones see again are retired as superseded, so the map does not keep every visit."""
+    from pipeline.mapping.refresh import refresh_map
+
+    _, refreshed = maps
+    visit = small_scene / "changed-2-visit1"
+    generate_changed(visit, seed=1, size="small", changed=2, visit=1)
+    before = {p["name"]: p["state"] for p in refreshed.photos}
+    s = refresh_map(refreshed.root, visit / "images", tmp_path / "again")
+    again = mapbundle.load(s.bundle_dir)
+    after = {p["name"]: p for p in again.photos}
+    names = {im.name for im in again.reconstruction().images.values() if im.has_pose}
+    for name, state in before.items():
+        if state == "retired":
+            assert after[name]["state"] == "retired" and name not in names, name
+    assert all(n.startswith("v1-") for n in after if n not in before)
+    # This visit retires photos too (earlier ones it sees again): the visits replace each
+    # other instead of piling up.
+    newly = {n for n, p in after.items() if p["state"] == "retired" and before.get(n) != "retired"}
+    assert any("superseded" in after[n]["reason"] for n in newly), newly
+    assert not names & newly

@@ -16,7 +16,11 @@ are (what is left of a removed cabinet).
 
 An old photo is retired when `photo_share` of its observed points are retired: what it
 showed is gone (a moved table photographed close up), and it would keep localisation
-matching against the old state.
+matching against the old state. It is also retired, as superseded, when the new photos
+observe `superseded_share` of the points it still holds: what it showed is in the newer
+photos, and an area refreshed again and again would otherwise keep every visit's photos
+(over three refreshes of the small scene's changed area the live bundle grew 5.7 -> 10.0
+-> 14.4 -> 19.3 MB without this, and stays at 8.3-8.8 MB with it).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ class ChangeOptions:
     alpha: float = 0.05
     voxel_m: float = 0.25
     photo_share: float = 0.5
+    superseded_share: float = 0.8
 
 
 @dataclass
@@ -148,8 +153,9 @@ def find_contradicted(rec, new_names: set[str], options: ChangeOptions | None = 
     whole = {c for c, n in looked_per.items() if n >= 3 and gone_per[c] >= 0.5 * n}
     gone |= looked & old_only & np.array([c in whole for c in cells], bool)
     retired = [int(p) for p in pids[gone]]
-    # Photos whose points are mostly retired.
+    # Photos whose points are mostly retired, or mostly seen by the new photos too.
     gone_set = set(retired)
+    seen_new = {int(p) for p, t in zip(pids, tracks, strict=True) if t & new_ids}
     photos: dict[str, str] = {}
     for iid, im in images.items():
         if iid in new_ids:
@@ -157,8 +163,12 @@ def find_contradicted(rec, new_names: set[str], options: ChangeOptions | None = 
         obs = [p.point3D_id for p in im.points2D if p.has_point3D()]
         if obs:
             share = sum(p in gone_set for p in obs) / len(obs)
+            kept = [p for p in obs if p not in gone_set]
+            covered = sum(p in seen_new for p in kept) / len(kept) if kept else 0.0
             if share >= o.photo_share:
                 photos[im.name] = f"{share:.0%} of what it showed is contradicted by the new photos"
+            elif covered >= o.superseded_share:
+                photos[im.name] = f"superseded: the new photos see {covered:.0%} of what it showed"
     return ChangeReport(
         points_old=int(old_only.sum()),
         points_looked_at=int((looked & old_only).sum()),

@@ -447,28 +447,33 @@ def generate_changed(
     size: str = "small",
     changed: int = 2,
     workers: int | None = None,
+    visit: int = 0,
 ) -> dict:
     """The scene of `seed`/`size` after `changed` changes (pipeline/scene/change.py),
     rendered into `out` (the changed state's directory, beside the scene's own): images/
     (the contributor's photos of the changed area, in the new state), queries/ (positive
     photos of the new state: near the change and elsewhere) and ground_truth/ (the new
     state's floor plan, boxes and route cases, changes.json, images.json, queries.json,
-    scene.json last). An existing complete render is reused."""
+    scene.json last). An existing complete render is reused. `visit` > 0: another visit
+    to the same changed state, the contributor's photos taken from other places (named
+    v<visit>-r000.jpg, ...), for refreshing the same area again."""
     from pipeline.scene.change import changed_scene, refresh_walk
 
     out = Path(out)
     meta_path = out / "ground_truth" / "scene.json"
-    key = (SCHEMA, GENERATOR, seed, size, changed)
+    key = (SCHEMA, GENERATOR, seed, size, changed, visit)
     if meta_path.exists():
         meta = json.loads(meta_path.read_text())
-        if tuple(meta.get(k) for k in ("schema", "generator", "seed", "size", "changed")) == key:
+        fields = ("schema", "generator", "seed", "size", "changed")
+        if (*(meta.get(k) for k in fields), meta.get("visit", 0)) == key:
             _log(f"scene: reusing the changed render in {out}")
             return meta
     workers = workers or min(2, os.cpu_count() or 1)
     t0 = time.perf_counter()
     base, base_shots, _ = scene_and_walk(seed, size)
     scene, changes = changed_scene(base, changed, seed)
-    rng = np.random.default_rng([seed, 18, changed, 1])
+    again = [visit] if visit else []  # the first visit draws as before
+    rng = np.random.default_rng([seed, 18, changed, 1, *again])
     shots = refresh_walk(scene, changes, rng)
     if not shots:
         raise RuntimeError("no refresh photo could be placed around the changes")
@@ -487,9 +492,9 @@ def generate_changed(
         (out / d).mkdir(parents=True, exist_ok=True)
     _RENDERERS["changed"] = Renderer(scene, seed)
     _log(f"scene: rendering {len(shots)} photos of the changed area of {base.name} into {out}")
-    names = [f"r{i:03d}.jpg" for i in range(len(shots))]
+    names = [f"{f'v{visit}-' if visit else ''}r{i:03d}.jpg" for i in range(len(shots))]
     jobs = [
-        ("changed", s.pose.R, s.pose.t, Lighting(), [seed, 18, 1, i], None)
+        ("changed", s.pose.R, s.pose.t, Lighting(), [seed, 18, 1, i, *again], None)
         for i, s in enumerate(shots)
     ]
     _render_all(jobs, [out / "images" / n for n in names], workers, _bar("refresh photos"))
@@ -521,6 +526,7 @@ def generate_changed(
         "seed": seed,
         "size": size,
         "changed": changed,
+        **({"visit": visit} if visit else {}),
         "scene": scene.name,
         "base_scene": base.name,
         "changes": changes,
