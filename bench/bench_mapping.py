@@ -2,7 +2,7 @@
 time per stage, scaling, pair selection, grow against rebuild, bad photos, real sets.
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_mapping.py \
-        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,robust,datasets]
+        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,sparse,merge,robust,datasets]
 
 Parts (each adds its section to bench/results/mapping.json, so they can run separately):
 - features: feature budget / image size trade-off on the first 75 photos;
@@ -11,6 +11,14 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
 - mapper: the global mapper on the first 150 photos (compare with pairs' default row);
 - grow: build the first half of the photos, grow with the second half, beside the full
   build's time;
+- sparse: every second photo of the first 120 built alone (a thin, uneven upload: its
+  fragments as the build reports them), then grown with the 60 photos in between;
+- merge: two maps built apart from the two halves of the walk, which share the middle
+  fifth (each takes every other photo of it), merged (pipeline/mapping/merge_maps.py);
+- refreshes: the small scene's map refreshed three times over the same changed area
+  (`--changed 2`, three visits with photos from other places): photos, points and bundle
+  sizes after each (the live part: what a server fetches, without database.db and
+  retrieval.npz, which only grow reads); always on data/scenes/small-1;
 - robust: the first 150 photos + a truncated JPEG + a photo of another place;
 - datasets: tum-fr3-office (its published intrinsics) and virtual-gallery (12 mapping
   photos; camera centres against its ground truth after a similarity alignment).
@@ -256,6 +264,148 @@ def part_grow(scene, work, truth, rebuild_row=None):
     return {"base": base, "grow": grown, "rebuild": full}
 
 
+def _photo_dir(work: Path, name: str, photos: list[Path]) -> Path:
+    d = work / name
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir()
+    for ph in photos:
+        os.symlink(ph.resolve(), d / ph.name)
+    return d
+
+
+def _gcp_for(scene: Path, work: Path, name: str, photos: list[Path], truth) -> Path:
+    """The scene's GCPs among `photos`, or (fewer than 3) 6 of them spread evenly with
+    their true camera centres."""
+    rows = (scene / "ground_truth" / "gcp.csv").read_text().splitlines()
+    names = {ph.name for ph in photos}
+    keep = [x for x in rows[1:] if x.split(",")[0] in names]
+    if len(keep) < 3:
+        pick = [photos[int(k)].name for k in np.linspace(0, len(photos) - 1, 6)]
+        keep = [f"{m},{truth[m][0]:.4f},{truth[m][1]:.4f},{truth[m][2]:.4f}" for m in pick]
+    out = work / f"gcp-{name}.csv"
+    out.write_text("\n".join([rows[0], *keep]) + "\n")
+    return out
+
+
+def part_sparse(scene, work, truth, n=120):
+    """Every second photo of the first `n`, then the photos in between (issue 18); GCPs
+    on the sparse set only (the photos in between add none)."""
+    first = sorted((scene / "images").iterdir())[:n]
+    dirs = {"odd": _photo_dir(work, "sparse-odd", first[::2]),
+            "between": _photo_dir(work, "sparse-between", first[1::2])}  # fmt: skip
+    gcp_sparse = _gcp_for(scene, work, "sparse", first[::2], truth)
+    base = run(dirs["odd"], work / "sparse", gcp_sparse, BuildOptions(), truth,
+               label=f"every 2nd of first {n}")  # fmt: skip
+    rep = mapbundle.load(work / "sparse").report
+    base["fragments_first_pass"] = rep.get("fragments_first_pass")
+    base["other_fragments"] = rep.get("other_fragments")
+    out = work / "sparse-grown"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    s = grow_map(work / "sparse", dirs["between"], out)
+    grown = {
+        "label": f"grown +{len(first[1::2])}",
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "registered_new": s.registered_new,
+        "fragments": s.fragments,
+        "pairs_matched": s.pairs_matched,
+        "metric": s.metric,
+        "timings_s": s.timings_s,
+        "cpu_s": s.cpu_s,
+        "wall_s": r(time.perf_counter() - t0, 1),
+        "centre_error": centre_errors(s.bundle_dir, truth),
+    }
+    print(f"  {grown['label']:<28} {grown['registered']}/{grown['photos']} reg, "
+          f"{grown['fragments']} frag, err {grown['centre_error']}", file=sys.stderr)  # fmt: skip
+    return {"sparse": base, "grown": grown}
+
+
+def part_merge(scene, work, truth, share=0.2):
+    """Halves built apart, sharing the middle `share` of the walk, then merged."""
+    from pipeline.mapping.merge_maps import merge_maps
+
+    photos = sorted((scene / "images").iterdir())
+    n = len(photos)
+    lo, hi = int(n * (1 - share) / 2), int(n * (1 + share) / 2)
+    a = photos[:lo] + photos[lo:hi:2]
+    b = photos[lo + 1 : hi : 2] + photos[hi:]
+    rows = {}
+    for name, part in (("a", a), ("b", b)):
+        d = _photo_dir(work, f"merge-{name}", part)
+        rows[name] = run(d, work / f"map-{name}", _gcp_for(scene, work, name, part, truth),
+                         BuildOptions(), truth, label=f"half {name} ({len(part)})")  # fmt: skip
+    out = work / "merged"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    s, rep = merge_maps(work / "map-a", work / "map-b", b, out)
+    merged = {
+        "label": f"merged ({s.photos_given})",
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "fragments": s.fragments,
+        "pairs_matched": s.pairs_matched,
+        "metric": s.metric,
+        "timings_s": s.timings_s,
+        "cpu_s": s.cpu_s,
+        "wall_s": r(time.perf_counter() - t0, 1),
+        "centre_error": centre_errors(s.bundle_dir, truth),
+        "merge": rep.to_json(),
+    }
+    print(f"  {merged['label']:<28} {merged['registered']}/{merged['photos']} reg, "
+          f"{merged['fragments']} frag, err {merged['centre_error']}", file=sys.stderr)  # fmt: skip
+    return {"overlap_photos": hi - lo, "a": rows["a"], "b": rows["b"], "merged": merged}
+
+
+def _sizes(bundle: Path) -> dict:
+    from contracts.mapstore import GROW_ONLY
+
+    files = [f for f in bundle.rglob("*") if f.is_file()]
+    total = sum(f.stat().st_size for f in files)
+    grow_only = sum(f.stat().st_size for f in files if f.relative_to(bundle).parts[0] in GROW_ONLY)
+    return {"bundle_mb": r(total / 1e6, 2), "live_mb": r((total - grow_only) / 1e6, 2),
+            "grow_only_mb": r(grow_only / 1e6, 2)}  # fmt: skip
+
+
+def part_refreshes(work, visits=3):
+    """The small scene's map, refreshed `visits` times over one changed area."""
+    from pipeline.mapping.refresh import refresh_map
+    from pipeline.scene.generate import generate_changed
+
+    small = ROOT / "data" / "scenes" / "small-1"
+    truth = truth_of(small)
+    base = work / "refresh-0"
+    shutil.rmtree(base, ignore_errors=True)
+    s = build_map(small / "images", base, gcp=small / "ground_truth" / "gcp.csv")
+    rows = [{"label": "build", "photos": s.photos_given, "registered": s.photos_registered,
+             "points": s.points, "retired_photos": 0, "retired_points": 0,
+             "wall_s": r(s.timings_s.get("total"), 1),
+             **_sizes(base)}]  # fmt: skip
+    prev = base
+    for v in range(visits):
+        d = small / ("changed-2" if v == 0 else f"changed-2-visit{v}")
+        generate_changed(d, seed=1, size="small", changed=2, visit=v)
+        out = work / f"refresh-{v + 1}"
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        s = refresh_map(prev, d / "images", out)
+        ch = mapbundle.load(out).report.get("change") or {}
+        new_truth = {**truth, **truth_of(d)}
+        rows.append({
+            "label": f"refresh {v + 1}", "photos": s.photos_given,
+            "registered": s.photos_registered, "points": s.points,
+            "retired_photos": len(ch.get("photos_retired", {})),
+            "retired_points": ch.get("points_retired", 0),
+            "wall_s": r(time.perf_counter() - t0, 1),
+            "centre_error": centre_errors(s.bundle_dir, new_truth), **_sizes(out),
+        })  # fmt: skip
+        print(f"  {rows[-1]}", file=sys.stderr)
+        prev = out
+    return rows
+
+
 def part_robust(scene, work, truth, n=150):
     first = sorted((scene / "images").iterdir())[0]
     corrupt = work / "corrupt.jpg"
@@ -307,7 +457,7 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--scene", default=str(ROOT / "data" / "scenes" / "full-1"))
-    ap.add_argument("--parts", default="features,scaling,pairs,grow,robust,datasets")
+    ap.add_argument("--parts", default="features,scaling,pairs,grow,sparse,merge,robust,datasets")
     ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--keep-all", help="copy the bundle of the all-photos build here")
@@ -320,6 +470,7 @@ def main() -> int:
         "cpus": os.cpu_count(),
         "python": platform.python_version(),
         "note": "one run per figure; the machine was shared with other work",
+        "load_average_start": [round(v, 2) for v in os.getloadavg()],
     }
     results["scene"] = {"path": str(scene), "photos": len(truth)}
     work = Path(tempfile.mkdtemp(prefix="bench-mapping-"))
@@ -327,6 +478,7 @@ def main() -> int:
     try:
         for part in args.parts.split(","):
             print(f"== {part}", file=sys.stderr)
+            load_before = [round(v, 2) for v in os.getloadavg()]
             if part == "features":
                 results["features"] = part_features(scene, work, truth)
                 print(table(results["features"], MAIN_COLS))
@@ -354,6 +506,19 @@ def main() -> int:
                 g = part_grow(scene, work, truth, rebuild_row=(every or [None])[0])
                 results["grow"] = g
                 print(table([g["base"], g["grow"], g["rebuild"]], MAIN_COLS))
+            elif part == "sparse":
+                results["sparse"] = part_sparse(scene, work, truth)
+                print(table([results["sparse"]["sparse"], results["sparse"]["grown"]], MAIN_COLS))
+            elif part == "merge":
+                results["merge"] = m = part_merge(scene, work, truth)
+                print(table([m["a"], m["b"], m["merged"]], MAIN_COLS))
+            elif part == "refreshes":
+                results["refreshes"] = rows = part_refreshes(work)
+                cols = ["label", "photos", "registered", "points", "retired_photos",
+                        "retired_points", "live_mb", "grow_only_mb", "wall_s"]  # fmt: skip
+                print("  ".join(f"{c:>14}" for c in cols))
+                for row in rows:
+                    print("  ".join(f"{str(row.get(c)):>14}" for c in cols))
             elif part == "robust":
                 results["robust"] = part_robust(scene, work, truth)
                 print(table([results["robust"]], MAIN_COLS))
@@ -364,6 +529,8 @@ def main() -> int:
                 print(table(results["datasets"], MAIN_COLS))
             else:
                 raise SystemExit(f"unknown part {part!r}")
+            results.setdefault("load_average_by_part", {})[part] = {
+                "start": load_before, "end": [round(v, 2) for v in os.getloadavg()]}  # fmt: skip
             save(results, out)
     finally:
         parallel.shutdown()
