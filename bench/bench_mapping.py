@@ -143,6 +143,28 @@ def run(photos, out: Path, gcp=None, options=None, truth=None, align=False, labe
     return row
 
 
+def grown_row(s, label: str, wall: float, truth, **extra) -> dict:
+    """The row of a grow (or a merge, which is one) from its BuildSummary, printed too."""
+    row = {
+        "label": label,
+        "photos": s.photos_given,
+        "registered": s.photos_registered,
+        "registered_ratio": r(s.registered_ratio),
+        "registered_new": s.registered_new,
+        "fragments": s.fragments,
+        "pairs_matched": s.pairs_matched,
+        "metric": s.metric,
+        "timings_s": s.timings_s,
+        "cpu_s": s.cpu_s,
+        "wall_s": r(wall, 1),
+        "centre_error": centre_errors(s.bundle_dir, truth),
+        **extra,
+    }
+    print(f"  {label:<28} {row['registered']}/{row['photos']} reg, {row['fragments']} frag, "
+          f"err {row['centre_error']}", file=sys.stderr)  # fmt: skip
+    return row
+
+
 def table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
     def get(row, key):
         v = row
@@ -242,19 +264,7 @@ def part_grow(scene, work, truth, rebuild_row=None):
     t0 = time.perf_counter()
     s = grow_map(work / "base", d2, out)
     wall = time.perf_counter() - t0
-    grown = {
-        "label": f"grow +{len(photos) - half}",
-        "photos": s.photos_given,
-        "registered": s.photos_registered,
-        "registered_ratio": r(s.registered_ratio),
-        "registered_new": s.registered_new,
-        "fragments": s.fragments,
-        "pairs_matched": s.pairs_matched,
-        "timings_s": s.timings_s,
-        "cpu_s": s.cpu_s,
-        "wall_s": r(wall, 1),
-        "centre_error": centre_errors(s.bundle_dir, truth),
-    }
+    grown = grown_row(s, f"grow +{len(photos) - half}", wall, truth)
     if rebuild_row is not None:  # the scaling part's build of all photos
         return {"base": base, "grow": grown, "rebuild": {**rebuild_row, "label": "rebuild (all)"}}
     full_dir, gcp_all, _ = subset(scene, None, work)
@@ -303,22 +313,7 @@ def part_sparse(scene, work, truth, n=120):
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     s = grow_map(work / "sparse", dirs["between"], out)
-    grown = {
-        "label": f"grown +{len(first[1::2])}",
-        "photos": s.photos_given,
-        "registered": s.photos_registered,
-        "registered_ratio": r(s.registered_ratio),
-        "registered_new": s.registered_new,
-        "fragments": s.fragments,
-        "pairs_matched": s.pairs_matched,
-        "metric": s.metric,
-        "timings_s": s.timings_s,
-        "cpu_s": s.cpu_s,
-        "wall_s": r(time.perf_counter() - t0, 1),
-        "centre_error": centre_errors(s.bundle_dir, truth),
-    }
-    print(f"  {grown['label']:<28} {grown['registered']}/{grown['photos']} reg, "
-          f"{grown['fragments']} frag, err {grown['centre_error']}", file=sys.stderr)  # fmt: skip
+    grown = grown_row(s, f"grown +{len(first[1::2])}", time.perf_counter() - t0, truth)
     return {"sparse": base, "grown": grown}
 
 
@@ -340,22 +335,8 @@ def part_merge(scene, work, truth, share=0.2):
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
     s, rep = merge_maps(work / "map-a", work / "map-b", b, out)
-    merged = {
-        "label": f"merged ({s.photos_given})",
-        "photos": s.photos_given,
-        "registered": s.photos_registered,
-        "registered_ratio": r(s.registered_ratio),
-        "fragments": s.fragments,
-        "pairs_matched": s.pairs_matched,
-        "metric": s.metric,
-        "timings_s": s.timings_s,
-        "cpu_s": s.cpu_s,
-        "wall_s": r(time.perf_counter() - t0, 1),
-        "centre_error": centre_errors(s.bundle_dir, truth),
-        "merge": rep.to_json(),
-    }
-    print(f"  {merged['label']:<28} {merged['registered']}/{merged['photos']} reg, "
-          f"{merged['fragments']} frag, err {merged['centre_error']}", file=sys.stderr)  # fmt: skip
+    merged = grown_row(s, f"merged ({s.photos_given})", time.perf_counter() - t0, truth,
+                       merge=rep.to_json())  # fmt: skip
     return {"overlap_photos": hi - lo, "a": rows["a"], "b": rows["b"], "merged": merged}
 
 

@@ -280,13 +280,27 @@ def run_build(
     pipeline.mapping.BuildOptions (the defaults when None); `wait_s`: how long to wait
     for another job's lease on the map (0: MapBusy at once, for the queue to retry)."""
     store = open_store(settings)
+    return _once(store, msg.map_id, ctx, f"{msg.mode} job", wait_s,
+                 lambda: _run_build_locked(msg, ctx, settings, store, options))  # fmt: skip
+
+
+def _once(
+    store: ObjectStore,
+    map_id: str,
+    ctx: JobContext,
+    what: str,
+    wait_s: float,
+    run: Callable[[], dict[str, Any]],
+) -> dict[str, Any]:
+    """`run` under the map's lease, unless this job already published (a redelivered
+    message, or another attempt that finished while this one waited for the lease)."""
     ctx.check_cancelled("starting")
-    done = mapstore.published_job(store, msg.map_id, ctx.job_id)
+    done = mapstore.published_job(store, map_id, ctx.job_id)
     if done is None:
-        with map_lease(store, msg.map_id, ctx, f"{msg.mode} job", wait_s):
-            done = mapstore.published_job(store, msg.map_id, ctx.job_id)  # while we waited
+        with map_lease(store, map_id, ctx, what, wait_s):
+            done = mapstore.published_job(store, map_id, ctx.job_id)  # while we waited
             if done is None:
-                return _run_build_locked(msg, ctx, settings, store, options)
+                return run()
     ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
     ctx.records.succeed(ctx.job_id, done)
     return done
@@ -475,16 +489,8 @@ def run_merge(
     merge_maps.py): the first map's photos and frame, the second's photos grown into it.
     `options`: pipeline.mapping.BuildOptions (the defaults when None)."""
     store = open_store(settings)
-    ctx.check_cancelled("starting")
-    done = mapstore.published_job(store, msg.map_id, ctx.job_id)
-    if done is None:
-        with map_lease(store, msg.map_id, ctx, "merge job", wait_s):
-            done = mapstore.published_job(store, msg.map_id, ctx.job_id)
-            if done is None:
-                return _run_merge_locked(msg, ctx, settings, store, options)
-    ctx.log(f"this job already published version {done.get('version')}; nothing to redo")
-    ctx.records.succeed(ctx.job_id, done)
-    return done
+    return _once(store, msg.map_id, ctx, "merge job", wait_s,
+                 lambda: _run_merge_locked(msg, ctx, settings, store, options))  # fmt: skip
 
 
 def _run_merge_locked(

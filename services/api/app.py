@@ -301,13 +301,17 @@ def rebuild_navigation(map_id: MapIdDep, store: StoreDep, queue: QueueDep) -> JS
     if mapstore.current(store, map_id) is None:
         raise HTTPException(status_code=404, detail=f"map {map_id!r} has no published version")
     job_id = uuid.uuid4().hex
-    msg = NavigationJobMessage(job_id=job_id, map_id=map_id)
+    return _queued(queue, "navigation", NavigationJobMessage(job_id=job_id, map_id=map_id))
+
+
+def _queued(queue, kind: str, msg) -> JSONResponse:
+    """Queue a job message; 202 with where to watch the job, 503 when the queue is down."""
     try:
-        queue.submit("navigation", map_id, msg, job_id=job_id)
+        queue.submit(kind, msg.map_id, msg, job_id=msg.job_id)
     except QueueUnavailable as exc:
         raise HTTPException(status_code=503, detail=str(exc)) from None
     return JSONResponse(
-        status_code=202, content={"job_id": job_id, "job_url": f"/v1/jobs/{job_id}"}
+        status_code=202, content={"job_id": msg.job_id, "job_url": f"/v1/jobs/{msg.job_id}"}
     )
 
 
@@ -333,15 +337,8 @@ def merge_maps(
         raise HTTPException(
             status_code=409, detail=f"map {map_id!r} exists already: merge into a new map id"
         )
-    job_id = uuid.uuid4().hex
-    msg = MergeJobMessage(job_id=job_id, map_id=map_id, sources=body.maps)
-    try:
-        queue.submit("merge", map_id, msg, job_id=job_id)
-    except QueueUnavailable as exc:
-        raise HTTPException(status_code=503, detail=str(exc)) from None
-    return JSONResponse(
-        status_code=202, content={"job_id": job_id, "job_url": f"/v1/jobs/{job_id}"}
-    )
+    msg = MergeJobMessage(job_id=uuid.uuid4().hex, map_id=map_id, sources=body.maps)
+    return _queued(queue, "merge", msg)
 
 
 @router.get("/jobs", response_model=JobList, dependencies=[Operator])
