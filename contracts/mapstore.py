@@ -110,8 +110,15 @@ class Keys:
 
 
 def map_ids(store: ObjectStore) -> list[str]:
-    """Every map that has anything in the store."""
-    return sorted({k.split("/")[1] for k in store.list("maps/") if k.count("/") >= 2})
+    """Every map that has photos or versions. A map's other keys do not make it one: a
+    refused merge or build leaves its expired lease (LOCK) and its job's result behind,
+    and an open upload session has no accepted photo yet."""
+    found = set()
+    for key in store.list("maps/"):
+        parts = key.split("/")
+        if len(parts) >= 4 and parts[2] in ("photos", "versions"):
+            found.add(parts[1])
+    return sorted(found)
 
 
 def exists(store: ObjectStore, map_id: str) -> bool:

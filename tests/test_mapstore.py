@@ -209,3 +209,17 @@ def test_photoset_accepted_whole_or_not_at_all(store):
         mapstore.accept_photoset(store, "lib", "grow", bad)
     # Nothing of the failed set stayed behind.
     assert len(mapstore.photo_keys(store, "lib")) == 3
+
+
+def test_a_map_is_listed_once_it_has_photos_or_a_version(store, tmp_path):
+    # What a refused merge or build leaves (its expired lease, its job's result) and an
+    # open upload session do not make a map.
+    lock = mapstore.MapLock(store, "refused", "job-r")
+    lock.acquire()
+    lock.release()
+    store.put_bytes(mapstore.Keys("refused").job("job-r"), b"{}")
+    store.put_bytes("maps/pending/uploads/" + "0" * 32 + "/session.json", b"{}")
+    assert mapstore.map_ids(store) == []
+    mapstore.accept_photoset(store, "shot", "build", [mapstore.Photo("a.jpg", lambda: b"jpeg")])
+    mapstore.publish(store, "built", _bundle(tmp_path / "b", "one"))
+    assert mapstore.map_ids(store) == ["built", "shot"]

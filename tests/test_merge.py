@@ -16,6 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from contracts import mapstore
+from contracts.storage import LocalStore
+
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 TUM = DATASETS / "tum-fr3-office" / "rgb"
 TUM_CAMERA = "PINHOLE:535.4,539.2,320.1,247.6"
@@ -118,6 +121,8 @@ def test_merge_without_overlap_is_refused(two_maps):
     home = tmp / "home" / "maps" / "nowhere"
     assert not (home / "CURRENT").exists()
     assert not [f for f in home.rglob("*") if f.is_file() and "photos" in f.parts]
+    # Its expired lease and job result stay, but no map is listed for them.
+    assert "nowhere" not in mapstore.map_ids(LocalStore(tmp / "home"))
     for bad, why in ((["west", "west"], "itself"), (["west", "never-built"], "no published")):
         r = _cli(["merge", *bad, "--into", "x"], env)
         assert r.returncode == 2 and why in r.stderr, r.stderr[-1000:]
