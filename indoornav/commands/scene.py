@@ -14,9 +14,10 @@ def register(sub) -> None:
     g.add_argument("--seed", type=int, default=1)
     g.add_argument(
         "--size",
-        choices=["small", "full", "varied"],
+        choices=["small", "full", "varied", "tworooms"],
         default="small",
-        help="small/full: fixed layouts; varied: a layout drawn from the seed",
+        help="small/full: fixed layouts; varied: a layout drawn from the seed; tworooms: two "
+        "rooms joined by a bare corridor (a map made to fragment)",
     )
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")

@@ -57,7 +57,8 @@ QUERY_COUNTS = {
     },
 }
 QUERY_COUNTS["varied"] = QUERY_COUNTS["full"]
-ROUTE_COUNTS = {"small": 6, "full": 24, "varied": 30}
+QUERY_COUNTS["tworooms"] = QUERY_COUNTS["small"]
+ROUTE_COUNTS = {"small": 6, "full": 24, "varied": 30, "tworooms": 12}
 SIZES = tuple(QUERY_COUNTS)
 GCP_COUNT = 6
 
@@ -296,7 +297,7 @@ def scene_and_walk(seed: int, size: str) -> tuple[lay.Scene, list, np.random.Gen
     route cases go on drawing from it). A `varied` layout is drawn again (the next
     attempt of the same seed) until the walk fits it."""
     if size != "varied":
-        scene = lay.library(size)
+        scene = lay.tworooms() if size == "tworooms" else lay.library(size)
         rng = np.random.default_rng([seed, 7])
         return scene, mapping_walk(scene, size, rng), rng
     for attempt in range(100):
@@ -339,7 +340,7 @@ def generate(
             _log(f"scene: reusing the render in {out}")
             return meta
     if size not in QUERY_COUNTS:
-        raise ValueError(f"unknown scene size {size!r}: small, full or varied")
+        raise ValueError(f"unknown scene size {size!r}: small, full, varied or tworooms")
     workers = workers or min(2, os.cpu_count() or 1)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

@@ -268,6 +268,43 @@ def library(size: str) -> Scene:
     raise ValueError(f"unknown scene size {size!r} (small or full)")
 
 
+def tworooms() -> Scene:
+    """Two 8 m x 8 m rooms joined by a bare corridor 2 m long and 1.4 m wide: the scene
+    made to fragment (issue 18). The walls between the rooms are solid blocks; the
+    corridor's own walls are plain paint, so the few photos taken in it share little with
+    either room."""
+    W, D, H = 18.0, 8.0, 3.0
+    boxes = _room_shell(W, D, H)
+    # The partition, x 8-10, with the corridor at z 3.3-4.7: posters face the rooms only.
+    faces = {"px": "wall", "nx": "wall"}
+    for label, z0, z1 in (("partition_south", 0.0, 3.3), ("partition_north", 4.7, D)):
+        box_ = Box(label, "wall", (8.0, 0, z0), (10.0, H, z1), faces, "painted", obstacle=True)
+        boxes.append(box_)
+    # Room A (west).
+    boxes.append(_shelf_row("shelf_a", 3.0, 2.6, 3.5, 5.4, 2.0))
+    boxes.append(_wall_case("wallcase_a", 2.0, 7.6, 6.0, 8.0, 2.2, "nz"))
+    boxes += _table("table_a", 5.2, 4.0, 1.2, 0.8)
+    boxes += _chair("chair_aa", 4.9, 3.35, "pz")
+    boxes += _chair("chair_ab", 5.5, 4.65, "nz")
+    boxes.append(_cabinet("cabinet_a", 1.5, 0.0, 3.5, 0.45, 1.1, "pz"))
+    # Room B (east).
+    boxes.append(_shelf_row("shelf_b", 14.5, 2.6, 15.0, 5.4, 2.0))
+    boxes.append(_cabinet("cabinet_b", 12.0, 0.0, 14.0, 0.45, 1.1, "pz"))
+    boxes.append(_pillar("pillar_b", 12.6, 5.4, H))
+    boxes.append(_desk("desk_b", 16.9, 5.6, 17.7, 7.2))
+    boxes += _table("table_b", 12.8, 2.8, 1.2, 0.8)
+    return Scene(
+        "tworooms",
+        W,
+        D,
+        H,
+        tuple(boxes),
+        _lamps(W, D, H, 3.5),
+        blank_spans=(("wall_east", 3.4, 4.8), ("wall_south", 4.4, 5.8)),
+        movable=("chair_aa", -0.5, -0.3),
+    )
+
+
 def _bench(label: str, x0, z0, x1, z1, h: float = 0.45) -> Box:
     return Box(label, "bench", (x0, 0, z0), (x1, h, z1), default="wood", obstacle=True)
 

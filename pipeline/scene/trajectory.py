@@ -120,6 +120,15 @@ def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot
         # One clockwise loop looking in at the furniture and across at the far walls.
         w.walk(_rect(m, m, W - m, D - m)[::-1], -50.0, "loop_cw", closed=True)
         return w.shots
+    if size == "tworooms":
+        # A clockwise loop in each room, looking in; between them, the corridor walked
+        # once, looking along it (layout.tworooms).
+        w.walk([(6.5, 4.0), (6.5, 1.5), (1.5, 1.5), (1.5, 6.5), (6.5, 6.5)], -50.0,
+               "room_a", closed=True)  # fmt: skip
+        w.walk([(6.5, 4.0), (11.5, 4.0)], 0.0, "corridor")
+        w.walk([(11.5, 4.0), (11.5, 6.5), (16.5, 6.5), (16.5, 1.5), (11.5, 1.5)], -50.0,
+               "room_b", closed=True)  # fmt: skip
+        return w.shots
     m = 1.5
     loop = _rect(m, m, W - m, D - m)
     w.walk(loop, -45.0, "loop_ccw", closed=True)
