@@ -111,6 +111,9 @@ def test_gcp_alignment_rejects_the_bad_control_point(half_map, small_scene):
     geo = b.report["georeferencing"]
     assert geo["gcp_rejected"] == [BAD_GCP]
     assert len(geo["gcp_used"]) == 4
+    # ... and says so where an operator reads the build's outcome.
+    said = [w for w in b.report["warnings"] if "disagree with the model" in w]
+    assert len(said) == 1 and "1 of 5 GCPs" in said[0] and BAD_GCP in said[0], said
     truth = _truth(small_scene)
     c = camera_centres(b.reconstruction())
     err = np.array([np.linalg.norm(c[n] - truth[n]) for n in c])

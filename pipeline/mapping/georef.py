@@ -219,6 +219,15 @@ def georeference(rec, gcps: list[GCP] | None, options: GeorefOptions) -> GeorefR
                     f"{options.gcp_inlier_threshold_m} m (worst {worst:.2f} m): the model or "
                     "the GCP file is wrong"
                 )
+            off = [(g.name, float(r)) for g, r, m in zip(usable, res, mask, strict=True) if not m]
+            if off:
+                warnings.append(
+                    f"{len(off)} of {len(usable)} GCPs disagree with the model ("
+                    + ", ".join(f"{n} by {r:.2f} m" for n, r in off)
+                    + "): a wrong GCP, or a part of the map placed wrongly (a bend at a weak "
+                    "link, or a false join of two places that look alike); the map is "
+                    "metric where the GCPs it used are"
+                )
             rec.transform(T.to_pycolmap())
             return GeorefResult(
                 metric=True,
