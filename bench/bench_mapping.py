@@ -2,7 +2,7 @@
 time per stage, scaling, pair selection, grow against rebuild, bad photos, real sets.
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_mapping.py \
-        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,sparse,merge,robust,datasets]
+        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,sparse,merge,fragments,robust,datasets]
 
 Parts (each adds its section to bench/results/mapping.json, so they can run separately):
 - features: feature budget / image size trade-off on the first 75 photos;
@@ -19,6 +19,10 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
   (`--changed 2`, three visits with photos from other places): photos, points and bundle
   sizes after each (the live part: what a server fetches, without database.db and
   retrieval.npz, which only grow reads); always on data/scenes/small-1;
+- fragments: the scene made to fragment (two rooms and a bare corridor, `scene generate
+  --size tworooms`, rendered into data/scenes/tworooms-1 when missing): every photo,
+  the photos without the corridor's (two models: nothing links the rooms), and that map
+  grown with the corridor's photos; fragments before and after fragment merging;
 - robust: the first 150 photos + a truncated JPEG + a photo of another place;
 - datasets: tum-fr3-office (its published intrinsics) and virtual-gallery (12 mapping
   photos; camera centres against its ground truth after a similarity alignment).
@@ -340,6 +344,45 @@ def part_merge(scene, work, truth, share=0.2):
     return {"overlap_photos": hi - lo, "a": rows["a"], "b": rows["b"], "merged": merged}
 
 
+def part_fragments(work, scene: Path | None = None) -> dict:
+    """The scene made to fragment (`scene generate --size tworooms`): two rooms joined by
+    a bare corridor. Built from every photo; without the corridor's photos (a gap in the
+    capture: nothing links the rooms, so two models are the honest answer); and that
+    build grown with the corridor's photos. Fragments as the mapper first returned them
+    and after fragment merging (pipeline/mapping/merge.py)."""
+    from pipeline.scene.generate import generate
+
+    scene = scene or ROOT / "data" / "scenes" / "tworooms-1"
+    generate(scene, seed=1, size="tworooms")
+    truth = truth_of(scene)
+    shots = json.loads((scene / "ground_truth" / "images.json").read_text())
+    photos = sorted((scene / "images").iterdir())
+    corridor = {x["name"] for x in shots if x["segment"] == "corridor"}
+    gap = [ph for ph in photos if ph.name not in corridor]
+
+    def built(name: str, part: list[Path], label: str) -> dict:
+        # The operator's GCP file names all six GCP photos, uploaded or not yet.
+        row = run(_photo_dir(work, f"frag-{name}", part), work / f"frag-map-{name}",
+                  scene / "ground_truth" / "gcp.csv", BuildOptions(), truth,
+                  label=label)  # fmt: skip
+        rep = mapbundle.load(work / f"frag-map-{name}").report
+        row["fragments_first_pass"] = rep.get("fragments_first_pass")
+        row["other_fragments"] = rep.get("other_fragments")
+        return row
+
+    rows = [built("all", photos, f"both rooms + corridor ({len(photos)})"),
+            built("gap", gap, f"no corridor photos ({len(gap)})")]  # fmt: skip
+    out = work / "frag-grown"
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    between = _photo_dir(work, "frag-corridor", [ph for ph in photos if ph.name in corridor])
+    s = grow_map(work / "frag-map-gap", between, out)
+    rows.append(grown_row(s, f"gap grown +{len(corridor)} corridor", time.perf_counter() - t0,
+                          truth, fragments_first_pass=None,
+                          other_fragments=mapbundle.load(out).report.get("other_fragments")))  # fmt: skip
+    return {"scene": str(scene), "corridor_photos": len(corridor), "rows": rows}
+
+
 def _sizes(bundle: Path) -> dict:
     from contracts.mapstore import GROW_ONLY
 
@@ -438,7 +481,9 @@ def main() -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     ap.add_argument("--scene", default=str(ROOT / "data" / "scenes" / "full-1"))
-    ap.add_argument("--parts", default="features,scaling,pairs,grow,sparse,merge,robust,datasets")
+    ap.add_argument(
+        "--parts", default="features,scaling,pairs,grow,sparse,merge,fragments,robust,datasets"
+    )
     ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--keep-all", help="copy the bundle of the all-photos build here")
@@ -500,6 +545,14 @@ def main() -> int:
                 print("  ".join(f"{c:>14}" for c in cols))
                 for row in rows:
                     print("  ".join(f"{str(row.get(c)):>14}" for c in cols))
+            elif part == "fragments":
+                results["fragments"] = f = part_fragments(work)
+                cols = ["label", "photos", "registered", "fragments_first_pass", "fragments",
+                        "other_fragments", "metric", "wall_s"]  # fmt: skip
+                print("  ".join(f"{c:>14}" for c in cols))
+                for row in f["rows"]:
+                    print("  ".join(f"{str(row.get(c)):>14}" for c in cols))
+                    print(f"{'':>14}  camera centres: {row.get('centre_error')}")
             elif part == "robust":
                 results["robust"] = part_robust(scene, work, truth)
                 print(table([results["robust"]], MAIN_COLS))

@@ -289,7 +289,9 @@ def tworooms() -> Scene:
     boxes.append(_cabinet("cabinet_a", 1.5, 0.0, 3.5, 0.45, 1.1, "pz"))
     # Room B (east).
     boxes.append(_shelf_row("shelf_b", 14.5, 2.6, 15.0, 5.4, 2.0))
-    boxes.append(_cabinet("cabinet_b", 12.0, 0.0, 14.0, 0.45, 1.1, "pz"))
+    # Not a second filing cabinet: two of one model, one in each room, looked alike
+    # enough (87 inliers between photos of them) to join the rooms wrongly in one model.
+    boxes.append(_wall_case("wallcase_b", 12.0, 0.0, 14.0, 0.45, 1.1, "pz"))
     boxes.append(_pillar("pillar_b", 12.6, 5.4, H))
     boxes.append(_desk("desk_b", 16.9, 5.6, 17.7, 7.2))
     boxes += _table("table_b", 12.8, 2.8, 1.2, 0.8)
