@@ -16,6 +16,11 @@ wall time is reported too). Then:
   on an idle machine, then routes sent 20 a second while a build job of the small scene
   runs through the same worker, until it finishes (at most 6000). `elapsed_ms` is the
   route query inside the service; the round trip adds HTTP and JSON.
+- localize by processes (`--processes 1,2 --rounds 2`): the gateway restarted as 1 and as
+  2 uvicorn worker processes behind one socket (each its own matcher pool), rounds
+  alternated, each warmed up with parallel queries; throughput and latency per round and
+  their medians (`localize_processes`). `--only-processes --keep HOME` runs only these on
+  the map `bench-full` that HOME holds, keeping the file's other figures.
 Percentiles are nearest-rank. Every figure is one run on a 2-core machine that other
 work shared at the time.
 """
@@ -27,6 +32,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import sys
 import tempfile
 import threading
@@ -131,6 +137,17 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=8)
     ap.add_argument("--queries", type=int, default=96)
     ap.add_argument("--keep", type=Path, default=None, help="INDOORNAV_HOME to keep/reuse")
+    ap.add_argument(
+        "--processes",
+        default="1,2",
+        help="gateway process counts for the localise-throughput rounds ('' skips)",
+    )
+    ap.add_argument("--rounds", type=int, default=2, help="rounds over --processes, alternated")
+    ap.add_argument(
+        "--only-processes",
+        action="store_true",
+        help="only the throughput rounds (on the map --keep holds)",
+    )
     args = ap.parse_args()
 
     from contracts import mapstore
@@ -144,6 +161,13 @@ def main() -> int:
         "scene": str(args.scene),
     }  # fmt: skip
     try:
+        if args.only_processes:
+            prev = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}
+            results = {**prev, "machine": results["machine"]}
+            results["localize_processes"] = by_processes(home, args)
+            RESULTS.write_text(json.dumps(results, indent=2))
+            print_processes(results["localize_processes"])
+            return 0
         with local_stack(home, dict(os.environ), "bench@%h") as base:
             from contracts.settings import Settings
 
@@ -226,6 +250,8 @@ def main() -> int:
                 "build_job_state": state["job"]["state"],
                 "build_stages_seen": stages,
             }  # fmt: skip
+        if args.processes:
+            results["localize_processes"] = by_processes(home, args)
     finally:
         if args.keep is None:
             shutil.rmtree(home, ignore_errors=True)
@@ -247,8 +273,57 @@ def main() -> int:
               f"{s['max']!s:>9}")  # fmt: skip
     print(f"localize: {L['throughput_per_s']} answers/s, found {L['found_ratio_positive']} of "
           f"positives, {L['found_ratio_negative']} of negatives")  # fmt: skip
+    if "localize_processes" in results:
+        print_processes(results["localize_processes"])
     print(f"wrote {RESULTS}")
     return 0
+
+
+def by_processes(home: Path, args) -> dict:
+    """Localise throughput with the gateway as 1 or more processes behind one socket (the
+    kernel spreads the clients' connections over them), each with its own matcher pool,
+    on the map published in `home`. Rounds alternate the counts (1, 2, 1, 2, ...) so a
+    change in the machine's load falls on both; each round starts its own stack, warms
+    every process with a burst of parallel queries, then measures."""
+    counts = [int(x) for x in args.processes.split(",") if x]
+    rounds = []
+    for k in range(args.rounds):
+        for n in counts:
+            load = [round(v, 2) for v in os.getloadavg()]
+            print(f"localize, {n} gateway process(es), round {k + 1} ...", file=sys.stderr,
+                  flush=True)  # fmt: skip
+            with (
+                local_stack(home, dict(os.environ), f"bench-p{n}@%h", processes=n,
+                            worker=False) as base,
+                httpx.Client(base_url=base, timeout=600) as client,
+            ):  # fmt: skip
+                # Warm-up: parallel queries reach every process (each loads the map and
+                # starts its matchers on its first query).
+                bench_localize(client, args.scene, "bench-full", max(8, 4 * n), 4 * 4 * n)
+                row = bench_localize(client, args.scene, "bench-full", args.clients,
+                                     args.queries)  # fmt: skip
+            rounds.append({"processes": n, "round": k + 1, "load_average_start": load, **row})
+    med = {}
+    for n in counts:
+        mine = [x for x in rounds if x["processes"] == n]
+        med[str(n)] = {
+            "throughput_per_s": round(statistics.median(x["throughput_per_s"] for x in mine), 2),
+            "round_trip_p50_ms": round(statistics.median(x["round_trip_ms"]["p50"] for x in mine), 1),
+        }  # fmt: skip
+    return {"scene": str(args.scene), "clients": args.clients, "queries_per_round": args.queries,
+            "cpus": os.cpu_count(), "rounds": rounds, "median": med}  # fmt: skip
+
+
+def print_processes(P: dict) -> None:
+    print(f"{'gateway processes':>18} {'round':>6} {'load':>6} {'answers/s':>10} "
+          f"{'p50 ms':>8} {'p95 ms':>8} {'found+':>7}")  # fmt: skip
+    for x in P["rounds"]:
+        print(f"{x['processes']:>18} {x['round']:>6} {x['load_average_start'][0]:>6} "
+              f"{x['throughput_per_s']:>10} {x['round_trip_ms']['p50']!s:>8} "
+              f"{x['round_trip_ms']['p95']!s:>8} {x['found_ratio_positive']!s:>7}")  # fmt: skip
+    for n, m in P["median"].items():
+        print(f"median, {n} process(es): {m['throughput_per_s']} answers/s, "
+              f"p50 {m['round_trip_p50_ms']} ms")  # fmt: skip
 
 
 if __name__ == "__main__":

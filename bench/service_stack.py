@@ -57,11 +57,15 @@ def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:
 
 
 @contextmanager
-def local_stack(home: Path, base_env: dict, worker_name: str) -> Iterator[str]:
-    """Start redis-server on a free port, a Celery worker and the gateway with `base_env`
-    plus the settings that tie them together (INDOORNAV_HOME, that Redis, no per-client
-    localise limit: every bench client is 127.0.0.1); yields the gateway's base URL and
-    stops all three on the way out. Their output goes to home/bench-processes.log."""
+def local_stack(
+    home: Path, base_env: dict, worker_name: str, processes: int = 1, worker: bool = True
+) -> Iterator[str]:
+    """Start redis-server on a free port, a Celery worker (unless `worker` is False) and
+    the gateway with `base_env` plus the settings that tie them together (INDOORNAV_HOME,
+    that Redis, no per-client localise limit: every bench client is 127.0.0.1); the
+    gateway runs as `processes` uvicorn worker processes behind one socket. Yields the
+    gateway's base URL and stops them all on the way out. Their output goes to
+    home/bench-processes.log."""
     redis_port = free_port()
     env = {
         **base_env,
@@ -77,15 +81,17 @@ def local_stack(home: Path, base_env: dict, worker_name: str) -> Iterator[str]:
         procs.append(subprocess.Popen(
             ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1", "--save", "",
              "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs))  # fmt: skip
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
-             "--pool", "solo", "-Q", "indoornav", "-n", worker_name, "--without-gossip",
-             "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
+        if worker:
+            procs.append(subprocess.Popen(
+                [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
+                 "--pool", "solo", "-Q", "indoornav", "-n", worker_name, "--without-gossip",
+                 "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
+                stderr=logs))  # fmt: skip
+        many = ["--workers", str(processes)] if processes > 1 else []
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
-             "--port", str(gport), "--log-level", "warning"], cwd=ROOT, env=env, stdout=logs,
-            stderr=logs))  # fmt: skip
+             "--port", str(gport), "--log-level", "warning", *many], cwd=ROOT, env=env,
+            stdout=logs, stderr=logs))  # fmt: skip
         base = f"http://127.0.0.1:{gport}"
         wait_http(base + "/healthz", procs[-1])
         yield base
