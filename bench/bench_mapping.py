@@ -21,8 +21,8 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
   retrieval.npz, which only grow reads); always on data/scenes/small-1;
 - fragments: the scene made to fragment (two rooms and a bare corridor, `scene generate
   --size tworooms`, rendered into data/scenes/tworooms-1 when missing): every photo,
-  the photos without the corridor's (two models: nothing links the rooms), and that map
-  grown with the corridor's photos; fragments before and after fragment merging;
+  the photos without the corridor's (no photo links the rooms), and that map grown with
+  the corridor's photos; fragments before and after merging and the GCP join;
 - robust: the first 150 photos + a truncated JPEG + a photo of another place;
 - datasets: tum-fr3-office (its published intrinsics) and virtual-gallery (12 mapping
   photos; camera centres against its ground truth after a similarity alignment).
@@ -347,9 +347,9 @@ def part_merge(scene, work, truth, share=0.2):
 def part_fragments(work, scene: Path | None = None) -> dict:
     """The scene made to fragment (`scene generate --size tworooms`): two rooms joined by
     a bare corridor. Built from every photo; without the corridor's photos (a gap in the
-    capture: nothing links the rooms, so two models are the honest answer); and that
-    build grown with the corridor's photos. Fragments as the mapper first returned them
-    and after fragment merging (pipeline/mapping/merge.py)."""
+    capture: no photo links the rooms); and that build grown with the corridor's photos.
+    Fragments as the mapper first returned them and after fragment merging
+    (pipeline/mapping/merge.py) and the GCP join (pipeline/mapping/gcp_join.py)."""
     from pipeline.scene.generate import generate
 
     scene = scene or ROOT / "data" / "scenes" / "tworooms-1"

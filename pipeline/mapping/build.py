@@ -40,6 +40,7 @@ from pipeline.mapping.features import (
     list_photos,
     photo_label,
 )
+from pipeline.mapping.gcp_join import GcpJoin, gcp_join_warning, join_by_gcps
 from pipeline.mapping.georef import GCP, GeorefOptions, georeference, read_gcp_csv
 from pipeline.mapping.mapper import MapperOptions, registered_names, run_mapper
 from pipeline.mapping.matching import MatchOptions, PairResult, match_pairs, write_to_database
@@ -95,6 +96,8 @@ class BuildReport:
     fragments_first_pass: int
     merge: MergeReport | None
     other_fragments: list[tuple[int, int]]  # (photos, points) of each model but the map's
+    # models no photo links to the map, joined through their own GCPs (gcp_join.py)
+    joined_by_gcps: list[GcpJoin] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return {
@@ -104,6 +107,7 @@ class BuildReport:
             "fragments_first_pass": self.fragments_first_pass,
             "merge": self.merge.to_json() if self.merge else None,
             "other_fragments": [{"photos": n, "points": p} for n, p in self.other_fragments],
+            "joined_by_gcps": [j.to_json() for j in self.joined_by_gcps],
         }
 
 
@@ -320,6 +324,7 @@ def build_map(
         first_pass = len(models)
         models, merge = _merge(models, ws, images, matched, options, timer)
         with timer.stage("georeferencing"):
+            models, joined = join_by_gcps(models, gcps, options.georef.gcp_inlier_threshold_m)
             geo = georeference(models[0], gcps, options.georef)
         ray = RayReport(
             ray_info.address or "local", ray_info.num_cpus, tasks_by_node, parallel.node_names()
@@ -331,6 +336,7 @@ def build_map(
             fragments_first_pass=first_pass,
             merge=merge,
             other_fragments=[(m.num_reg_images(), m.num_points3D()) for m in models[1:]],
+            joined_by_gcps=joined,
         )
         contents = BundleContents(
             kind="build",
@@ -346,7 +352,7 @@ def build_map(
             report=report,
             gcp=gcp,
             options=options,
-            warnings=list(geo.warnings),
+            warnings=list(geo.warnings) + [gcp_join_warning(j) for j in joined],
             timer=timer,
         )
         return write_bundle(contents, ws)

@@ -60,6 +60,7 @@ from pipeline.mapping.features import (
     PhotoFailure,
     extract_features,
 )
+from pipeline.mapping.gcp_join import gcp_join_warning, join_by_gcps
 from pipeline.mapping.georef import (
     GCP,
     GeorefResult,
@@ -181,6 +182,10 @@ def grow_map(
             warnings: list[str] = []
             with timer.stage("georeferencing"):
                 geo = _back_to_map_frame(models[0], old_centres, bundle, new_gcps, bo, warnings)
+                if geo.metric and len(models) > 1:  # models no photo links, placed by GCPs
+                    gcps = _all_gcps(bundle, new_gcps)
+                    models, joined = join_by_gcps(models, gcps, bo.georef.gcp_inlier_threshold_m)
+                    warnings += [gcp_join_warning(j) for j in joined]
             # Photos an earlier refresh retired stay retired (they are in no model).
             retired = {p["name"]: p.get("reason", "retired") for p in bundle.photos
                        if p.get("state") == "retired"}  # fmt: skip
@@ -469,9 +474,7 @@ def _back_to_map_frame(
     # New GCPs, or a map that was not metric while it has GCPs (too few of their photos
     # were placed: a sparse first upload), are applied now; a metric map keeps its frame.
     if new_gcps or (not bundle.metric and bundle.gcp_path):
-        old = read_gcp_csv(bundle.gcp_path) if bundle.gcp_path else []
-        names = {g.name for g in new_gcps}
-        return georeference(rec, [g for g in old if g.name not in names] + new_gcps, options.georef)
+        return georeference(rec, _all_gcps(bundle, new_gcps), options.georef)
     return GeorefResult(
         metric=bundle.metric,
         method=f"kept ({old_geo.get('method', 'unknown')})",
@@ -482,12 +485,17 @@ def _back_to_map_frame(
     )
 
 
+def _all_gcps(bundle: mapbundle.MapBundle, new_gcps: list[GCP]) -> list[GCP]:
+    """The map's GCPs with the new ones (a new one replaces an old one of its photo)."""
+    old = read_gcp_csv(bundle.gcp_path) if bundle.gcp_path else []
+    names = {g.name for g in new_gcps}
+    return [g for g in old if g.name not in names] + new_gcps
+
+
 def _combined_gcp_csv(bundle: mapbundle.MapBundle, new_gcps: list[GCP], work: Path) -> Path | None:
     if not new_gcps:
         return bundle.gcp_path
-    old = read_gcp_csv(bundle.gcp_path) if bundle.gcp_path else []
-    names = {g.name for g in new_gcps}
-    rows = [g for g in old if g.name not in names] + new_gcps
+    rows = _all_gcps(bundle, new_gcps)
     p = work / "gcp.csv"
     p.write_text(
         "image,x,y,z\n" + "".join(f"{g.name},{g.xyz[0]},{g.xyz[1]},{g.xyz[2]}\n" for g in rows)
