@@ -4,7 +4,10 @@ the gateway under uvicorn), each its own process on loopback. Not a benchmark it
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -80,28 +83,35 @@ def local_stack(
     try:
         procs.append(subprocess.Popen(
             ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1", "--save", "",
-             "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs))  # fmt: skip
+             "--appendonly", "no", "--dir", str(home)], stdout=logs, stderr=logs,
+            start_new_session=True))  # fmt: skip
         if worker:
             procs.append(subprocess.Popen(
                 [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
                  "--pool", "solo", "-Q", "indoornav", "-n", worker_name, "--without-gossip",
                  "--without-mingle", "-l", "WARNING"], cwd=ROOT, env=env, stdout=logs,
-                stderr=logs))  # fmt: skip
+                stderr=logs, start_new_session=True))  # fmt: skip
         many = ["--workers", str(processes)] if processes > 1 else []
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "services.gateway:app", "--host", "127.0.0.1",
              "--port", str(gport), "--log-level", "warning", *many], cwd=ROOT, env=env,
-            stdout=logs, stderr=logs))  # fmt: skip
+            stdout=logs, stderr=logs, start_new_session=True))  # fmt: skip
         base = f"http://127.0.0.1:{gport}"
         wait_http(base + "/healthz", procs[-1])
         yield base
     finally:
+        # Each process leads its own group (start_new_session): the whole group is
+        # stopped, so uvicorn's worker processes and their matcher pools go with it (with
+        # --workers, stopping the supervisor alone left a worker and its pool behind).
         for p in reversed(procs):
-            p.terminate()
-            try:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+            with contextlib.suppress(subprocess.TimeoutExpired):
                 p.wait(30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+            time.sleep(0.5)
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
         logs.close()
 
 
