@@ -200,3 +200,50 @@ def test_merge_renames_the_second_maps_names_the_first_uses():
     # the new name is free in both maps
     got = merged_names(["x.jpg", "b-x.jpg"], ["x.jpg", "b-2-x.jpg"], "b-")
     assert got == {"x.jpg": "b-3-x.jpg"}
+
+
+def _two_views(n_shared: int, n_other: int, seed: int):
+    """Keypoints and descriptors of two photos of one random scene: `n_shared` points seen
+    by both (the same descriptor, a little noise), `n_other` seen by one photo only."""
+    import pycolmap
+
+    rng = np.random.default_rng(seed)
+    cam = pycolmap.Camera.create_from_model_name(0, "SIMPLE_PINHOLE", 500.0, 640, 480)
+    X = rng.uniform([-2, -1.5, 4], [2, 1.5, 7], size=(n_shared, 3))
+    centres = (np.zeros(3), np.array([0.6, 0.0, 0.0]))
+    kps, descs = [], []
+    base = rng.normal(size=(n_shared, 128))
+    for c in centres:
+        x = X - c
+        uv = 500.0 * x[:, :2] / x[:, 2:] + [320, 240]
+        uv += rng.normal(scale=0.3, size=uv.shape)
+        d = base + rng.normal(scale=0.05, size=base.shape)
+        own_uv = rng.uniform([0, 0], [640, 480], size=(n_other, 2))
+        own_d = rng.normal(size=(n_other, 128))
+        kps.append(np.vstack([uv, own_uv]))
+        d = np.vstack([d, own_d])
+        descs.append(np.clip(64 + 20 * d, 0, 255).astype(np.uint8))
+    return kps, descs, [cam, cam]
+
+
+def test_a_pair_that_cannot_reach_its_inliers_is_not_verified_and_gets_the_same_verdict():
+    """Verification is skipped only where it could not succeed: with fewer raw matches
+    than the inliers a pair needs, the stored verdict is 'failed' whether or not RANSAC
+    ran, and a pair with enough matches is verified as before."""
+    from pipeline.mapping.matching import MatchOptions, match_chunk
+
+    kps, descs, cams = _two_views(n_shared=35, n_other=300, seed=4)
+    pairs = [(0, 1)]
+    fast = MatchOptions()
+    slow = MatchOptions(skip_hopeless=False)
+    for need in (15, 50):
+        a = match_chunk(pairs, kps, descs, cams, fast, required=[need])[0]
+        b = match_chunk(pairs, kps, descs, cams, slow, required=[need])[0]
+        assert 30 <= len(a.matches) < 50 and np.array_equal(a.matches, b.matches)
+        assert b.geometry is not None and b.num_inliers >= 30  # RANSAC finds the 35
+        if need == 15:  # enough matches: verified, exactly as without the shortcut
+            assert a.num_inliers == b.num_inliers
+        else:  # too few to reach 50: not verified, and stored as failed either way
+            assert a.geometry is None and a.num_inliers == 0
+            assert b.num_inliers < need
+

@@ -196,6 +196,7 @@ def match_and_store(
         images.cameras,
         options,
         progress=step,
+        capture_gap=images.capture_gap,
     )
     return results, write_to_database(db, images.image_ids, results, options, images.capture_gap)
 

@@ -7,6 +7,12 @@ milliseconds (BLAS), so we match in numpy with COLMAP's criteria (angle between 
 descriptors, max distance 0.7 rad, ratio 0.8, cross check) and verify with COLMAP's own
 two-view geometry estimator. Tasks only compute; the driver writes every match and
 two-view geometry into the database once (`write_to_database`), never many writers.
+
+A pair whose raw matches are fewer than the inliers it needs (`required_inliers`) is not
+verified: its inliers cannot exceed its matches, so it would be stored as failed anyway.
+Most pairs are such pairs (photos 4+ apart in the walk need 50 inliers, and most window and
+retrieval partners share only chance matches), and a failing RANSAC runs all its trials:
+on 780 window pairs of a rendered room they were 60% of verification time.
 """
 
 from __future__ import annotations
@@ -39,6 +45,10 @@ class MatchOptions:
     # cut verification from 27.5 to 16.5 ms a pair (one core); 1000 lost inliers on 2.
     ransac_max_trials: int = 2000
     seed: int = 0
+    # Verify only pairs with at least as many raw matches as the inliers they need (the
+    # module's doc); False verifies every pair with min_num_inliers matches (the matcher
+    # before, kept for the benchmark's side-by-side row). Same verdicts either way.
+    skip_hopeless: bool = True
 
 
 @dataclass
@@ -87,9 +97,11 @@ def match_chunk(
     descriptors: Sequence[np.ndarray],
     cameras: Sequence[object],
     options: MatchOptions,
+    required: Sequence[int] | None = None,
 ) -> list[PairResult]:
     """Ray task body: match and verify a chunk of pairs. `keypoints[i]` (N, >=2) original
-    pixels, `descriptors[i]` (N, 128) uint8, `cameras[i]` the pycolmap.Camera of photo i."""
+    pixels, `descriptors[i]` (N, 128) uint8, `cameras[i]` the pycolmap.Camera of photo i;
+    `required[k]`: the inliers pair k needs (default `min_num_inliers`)."""
     import pycolmap
 
     tvg_opts = pycolmap.TwoViewGeometryOptions()
@@ -107,11 +119,14 @@ def match_chunk(
         return unit[i]
 
     out: list[PairResult] = []
-    for i, j in pairs:
+    for k, (i, j) in enumerate(pairs):
         m = mutual_ratio_matches(get(i), get(j), options.max_ratio, options.max_distance)
         geom = None
         n_in = 0
-        if len(m) >= options.min_num_inliers:
+        need = options.min_num_inliers
+        if options.skip_hopeless and required is not None:
+            need = max(need, required[k])
+        if len(m) >= need:
             p1 = np.asarray(keypoints[i][:, :2], np.float64)
             p2 = np.asarray(keypoints[j][:, :2], np.float64)
             geom = pycolmap.estimate_two_view_geometry(cameras[i], p1, cameras[j], p2, m, tvg_opts)
@@ -122,6 +137,18 @@ def match_chunk(
     return out
 
 
+def _match_task(chunk: tuple[list[Pair], list[int]], **shared) -> list[PairResult]:
+    pairs, required = chunk
+    return match_chunk(pairs, required=required, **shared)
+
+
+_match_task.__name__ = "match_chunk"  # the name report.json's tasks_by_node counts
+
+
+def _gap(capture_gap: Callable[[int, int], int | None] | None, i: int, j: int) -> int | None:
+    return capture_gap(i, j) if capture_gap else abs(i - j)
+
+
 def match_pairs(
     pairs: Sequence[Pair],
     keypoints: Sequence[np.ndarray],
@@ -129,15 +156,22 @@ def match_pairs(
     cameras: Sequence[object],
     options: MatchOptions,
     progress: Callable[[int], None] | None = None,
+    capture_gap: Callable[[int, int], int | None] | None = None,
 ) -> list[PairResult]:
+    """`capture_gap`: as in `write_to_database`, so a pair that cannot reach the inliers
+    it needs is not verified."""
     pairs = sorted(pairs)
     n_chunks = parallel.num_chunks_for(len(pairs), min_chunk=40, per_cpu=4)
-    chunks = parallel.chunked(pairs, n_chunks)
+    chunks = [
+        (chunk, [required_inliers(options, _gap(capture_gap, i, j)) for i, j in chunk])
+        for chunk in parallel.chunked(pairs, n_chunks)
+    ]
     # keypoints are cut to x, y: the scale and orientation are not needed for verification
     kps = [np.ascontiguousarray(k[:, :2]) for k in keypoints]
     return parallel.map_chunks(
-        match_chunk,
+        _match_task,
         chunks,
+        weights=[len(c) for c, _ in chunks],
         shared={
             "keypoints": kps,
             "descriptors": list(descriptors),
@@ -175,8 +209,7 @@ def write_to_database(
             a, b = image_ids[r.i], image_ids[r.j]
             if database.exists_matches(a, b):
                 continue
-            gap = capture_gap(r.i, r.j) if capture_gap else abs(r.i - r.j)
-            if r.num_inliers < required_inliers(options, gap):
+            if r.num_inliers < required_inliers(options, _gap(capture_gap, r.i, r.j)):
                 r.num_inliers = 0
             database.write_matches(a, b, r.matches)
             if r.geometry is not None and r.num_inliers > 0:
