@@ -14,10 +14,11 @@ def register(sub) -> None:
     g.add_argument("--seed", type=int, default=1)
     g.add_argument(
         "--size",
-        choices=["small", "full", "varied", "tworooms"],
+        choices=["small", "full", "varied", "tworooms", "large"],
         default="small",
         help="small/full: fixed layouts; varied: a layout drawn from the seed; tworooms: two "
-        "rooms joined by a bare corridor (a map made to fragment)",
+        "rooms joined by a bare corridor (a map made to fragment); large: the full layout "
+        "twice in one 50 m hall, about 600 photos (the mapping benchmark's largest)",
     )
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")

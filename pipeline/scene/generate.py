@@ -58,9 +58,15 @@ QUERY_COUNTS = {
 }
 QUERY_COUNTS["varied"] = QUERY_COUNTS["full"]
 QUERY_COUNTS["tworooms"] = QUERY_COUNTS["small"]
-ROUTE_COUNTS = {"small": 6, "full": 24, "varied": 30, "tworooms": 12}
+QUERY_COUNTS["large"] = QUERY_COUNTS["full"]
+ROUTE_COUNTS = {"small": 6, "full": 24, "varied": 30, "tworooms": 12, "large": 24}
 SIZES = tuple(QUERY_COUNTS)
-GCP_COUNT = 6
+GCP_COUNT = 6  # at least; one every GCP_EVERY photos in a longer walk
+GCP_EVERY = 50
+
+
+def gcp_count(n_photos: int) -> int:
+    return max(GCP_COUNT, round(n_photos / GCP_EVERY))
 
 
 @dataclass
@@ -340,7 +346,7 @@ def generate(
             _log(f"scene: reusing the render in {out}")
             return meta
     if size not in QUERY_COUNTS:
-        raise ValueError(f"unknown scene size {size!r}: small, full, varied or tworooms")
+        raise ValueError(f"unknown scene size {size!r}: {', '.join(SIZES)}")
     workers = workers or min(2, os.cpu_count() or 1)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -398,7 +404,8 @@ def generate(
     )
     _write_json(gt / "floorplan.geojson", floorplan_geojson(scene))
     _write_json(gt / "boxes.json", [b.to_json() for b in scene.boxes])
-    gcp_idx = np.linspace(0, len(shots) - 1, GCP_COUNT + 2)[1:-1].round().astype(int)
+    n_gcp = gcp_count(len(shots))
+    gcp_idx = np.linspace(0, len(shots) - 1, n_gcp + 2)[1:-1].round().astype(int)
     with open(gt / "gcp.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["image", "x", "y", "z"])
@@ -426,7 +433,7 @@ def generate(
         },
         "agent_radius_m": AGENT_RADIUS,
         "camera_clearance_m": CLEARANCE,
-        "counts": {"images": len(shots), "queries": len(queries), "gcps": GCP_COUNT},
+        "counts": {"images": len(shots), "queries": len(queries), "gcps": n_gcp},
         "timings_s": {k: round(v, 2) for k, v in timings.items()},
     }
     if contact_sheet:

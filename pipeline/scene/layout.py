@@ -214,7 +214,28 @@ def _lamps(W: float, D: float, H: float, spacing: float) -> tuple[tuple[float, f
 
 
 def library(size: str) -> Scene:
-    """The mapped building. `full`: about 25 m x 13 m x 3 m; `small`: 12 m x 8 m x 3 m."""
+    """The mapped building. `full`: about 25 m x 13 m x 3 m; `small`: 12 m x 8 m x 3 m;
+    `large`: 50 m x 13 m x 3 m, the full library's furniture twice, side by side in one
+    hall (its west wall case once), about 600 photos: the mapping benchmark's largest
+    size. Each box draws its own textures, so the two halves look alike only in layout."""
+    if size == "large":
+        full = library("full")
+        W = 2 * full.width
+        boxes = _room_shell(W, full.depth, full.height)
+        inner = [b for b in full.boxes if b.kind not in ("wall", "floor", "ceiling")]
+        boxes += inner
+        boxes += [
+            replace(b.moved(full.width, 0.0), label=f"{b.label}_east")
+            for b in inner
+            if b.label != "wallcase_west"
+        ]
+        return replace(
+            full,
+            name="library-large",
+            width=W,
+            boxes=tuple(boxes),
+            lights=_lamps(W, full.depth, full.height, 4.0),
+        )
     if size == "full":
         W, D, H = 25.0, 13.0, 3.0
         boxes = _room_shell(W, D, H)
@@ -265,7 +286,7 @@ def library(size: str) -> Scene:
             blank_spans=(("wall_east", 3.4, 4.8), ("wall_south", 4.4, 5.8)),
             movable=("chair_1a", -0.5, -0.3),
         )
-    raise ValueError(f"unknown scene size {size!r} (small or full)")
+    raise ValueError(f"unknown scene size {size!r} (small, full or large)")
 
 
 def tworooms() -> Scene:
