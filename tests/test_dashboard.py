@@ -225,3 +225,52 @@ def test_dashboard_makes_an_earlier_version_current(browser, svc_stack, svc_vers
     page.locator("#versions").screenshot(path=ARTIFACTS / "dashboard_rollback.png")
     page.screenshot(path=ARTIFACTS / "dashboard_rollback_page.png", full_page=True)
     page.close()
+
+
+def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versioned_map):
+    """The map page's merge form: another map and a new id; an id that is taken is refused
+    with the API's reason and queues nothing; a new id queues the merge job and opens its
+    page, where the operator can follow or cancel it (cancelled here: the API and worker
+    tests run merges themselves)."""
+    a, _ = svc_versioned_map("small-merge-a")
+    b, _ = svc_versioned_map("small-merge-b")
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    asked = []
+
+    def accept(d):
+        asked.append(d.message)
+        d.accept()
+
+    page.on("dialog", accept)
+    page.goto(f"{svc_stack.base_url}/dashboard/maps/{a}{_signed_in(svc_stack)}")
+    page.wait_for_selector(f"#mergewith option[value='{b}']")
+    assert page.locator(f"#mergewith option[value='{a}']").count() == 0  # not with itself
+    page.select_option("#mergewith", b)
+    page.fill("#mergeinto", b)  # one of the two: refused, nothing queued
+    page.click("#mergeform button")
+    page.wait_for_function(
+        "() => document.getElementById('mergenote').textContent.startsWith('Not merged')"
+    )
+    assert "422" in page.inner_text("#mergenote") and "new map id" in page.inner_text("#mergenote")
+    page.locator("#mergeform").locator("..").screenshot(
+        path=ARTIFACTS / "dashboard_merge_refused.png"
+    )
+    jobs = httpx.get(
+        f"{svc_stack.base_url}/v1/jobs?map=small-merged", headers=svc_stack.operator_headers
+    )
+    assert jobs.json()["jobs"] == []
+    page.fill("#mergeinto", "small-merged")
+    page.click("#mergeform button")
+    page.wait_for_url("**/dashboard/jobs/*", timeout=20_000)
+    job_id = page.url.rsplit("/", 1)[1]
+    page.wait_for_selector("[data-state]")
+    assert "merge" in page.inner_text("main") and "small-merged" in page.inner_text("main")
+    assert len(asked) == 2 and f"Merge {a} and {b} into the new map small-merged" in asked[1]
+    page.screenshot(path=ARTIFACTS / "dashboard_merge_job.png", full_page=True)
+    page.click("#cancel")
+    page.wait_for_function("() => document.getElementById('control').textContent === 'cancelled'")
+    job = httpx.get(
+        f"{svc_stack.base_url}/v1/jobs/{job_id}", headers=svc_stack.operator_headers
+    ).json()
+    assert (job["kind"], job["map_id"], job["state"]) == ("merge", "small-merged", "cancelled")
+    page.close()

@@ -555,10 +555,20 @@ def _run_merge_locked(
     for old, new in renamed.items():
         ctx.log(f"{b_id}: photo {old} joins as {new} (the name is taken in {a_id})")
     bundle = work / "bundle"
+
+    def stop_if_cancelled(before: str) -> None:
+        # a cancelled merge leaves no photos behind (they would list the new map)
+        try:
+            ctx.check_cancelled(before)
+        except JobCancelled:
+            mapstore.forget(store, copied)
+            raise
+
     done_build = _marker(work, "build")
     if done_build.exists():
         summary = json.loads(done_build.read_text())
     else:
+        stop_if_cancelled("the merge")
         shutil.rmtree(bundle, ignore_errors=True)
         ctx.stage("merge", 0.1, f"growing {len(photos_b)} photos of {b_id} into {a_id}")
         try:
@@ -577,6 +587,7 @@ def _run_merge_locked(
         f"{summary.get('photos_given')} photos in the map, {summary.get('fragments')} fragment(s), "
         f"metric={summary.get('metric')}"
     )
+    stop_if_cancelled("the navigation")
     nav = _navigation_step(bundle, work, ctx, 0.8, 0.95)
     result = {"mode": "merge", "sources": list(msg.sources), "summary": summary,
               "navigation": nav}  # fmt: skip
