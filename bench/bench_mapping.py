@@ -2,13 +2,22 @@
 time per stage, scaling, pair selection, grow against rebuild, bad photos, real sets.
 
     RAY_AUTH_MODE=disabled .venv/bin/python bench/bench_mapping.py \
-        [--scene data/scenes/full-1] [--parts features,scaling,pairs,grow,sparse,merge,fragments,robust,datasets]
+        [--scene data/scenes/full-1] [--parts features,scaling,speed,large,pairs,grow,sparse,merge,fragments,robust,datasets]
 
 Parts (each adds its section to bench/results/mapping.json, so they can run separately):
 - features: feature budget / image size trade-off on the first 75 photos;
 - scaling: default build of the first 75, 150, 300 photos (capture order) and of all;
 - pairs: on the first 150 photos, windowed only / windowed + retrieval / exhaustive;
 - mapper: the global mapper on the first 150 photos (compare with pairs' default row);
+- speed: the first 300 photos side by side in one run (`--speed-photos`, `SPEED_ROWS`):
+  the defaults before (window 15, COLMAP's global bundle adjustment); the same with the
+  matcher before it skipped pairs with too few matches for their inliers; a window of 8
+  with retrieval covering the loops; the global mapper; 1024 SIFT features; a lighter
+  global bundle adjustment; window 8 with the lighter one (the defaults now); each row
+  with the load average at its start and its bundle's size;
+- large: build time by stage at 150, 300 and 600 photos of the large hall (`--size large`,
+  rendered into data/scenes/large-1 when missing), each size's cost per photo against
+  the first's (1.0: linear);
 - grow: build the first half of the photos, grow with the second half, beside the full
   build's time;
 - sparse: every second photo of the first 120 built alone (a thin, uneven upload: its
@@ -139,6 +148,10 @@ def run(photos, out: Path, gcp=None, options=None, truth=None, align=False, labe
     }
     if truth:
         row["centre_error"] = centre_errors(s.bundle_dir, truth, align=align)
+    row["sizes"] = sz = _sizes(Path(s.bundle_dir))
+    n = max(1, s.photos_given)
+    sz["live_mb_per_500_photos"] = r(sz["live_mb"] * 500 / n, 1)
+    sz["bundle_mb_per_500_photos"] = r(sz["bundle_mb"] * 500 / n, 1)
     print(
         f"  {label:<28} {row['registered']}/{row['photos']} reg, {row['fragments']} frag, "
         f"{row['pairs_matched']} pairs, {row['wall_s']} s, err {row.get('centre_error')}",
@@ -201,6 +214,15 @@ MAIN_COLS = [
 ]
 
 
+SPEED_COLS = [
+    *MAIN_COLS[:5],
+    ("verified", "pairs_verified"),
+    *MAIN_COLS[5:],
+    ("live MB/500", "sizes.live_mb_per_500_photos"),
+    ("load", "load_average_start"),
+]
+
+
 def part_features(scene, work, truth):
     rows = []
     for side, feats in [(800, 1024), (1024, 2048), (1024, 4096), (1600, 4096)]:
@@ -251,6 +273,49 @@ def part_mapper(scene, work, truth, n=150):
         mapper=replace(BuildOptions().mapper, kind=MapperKind.GLOBAL),
     )
     return [run(d, work / "b", gcp, o, truth, label=f"global mapper ({k})")]
+
+
+# Every row says its options in full (not against the defaults, which moved to the last
+# row after this table was measured): the window, the global bundle adjustment
+# (COLMAP's: at every 10% of growth, every point; lighter: every 30%, without the
+# redundant points) and what else differs.
+COLMAP_BA = {"ba_global_ratio": 1.1, "ba_global_ignore_redundant_points": False}
+W15 = {"window": 15}
+SPEED_ROWS = {
+    "window 15, COLMAP's BA (the default before)": {"pairs": W15, "mapper": COLMAP_BA},
+    "same, every pair verified (the matcher before)": {
+        "pairs": W15, "mapper": COLMAP_BA, "match": {"skip_hopeless": False},
+    },
+    "window 8, COLMAP's BA": {"mapper": COLMAP_BA},
+    "window 15, global mapper": {"pairs": W15, "mapper": {"kind": MapperKind.GLOBAL}},
+    "window 15, COLMAP's BA, 1024 SIFT features": {
+        "pairs": W15, "mapper": COLMAP_BA, "features": {"max_num_features": 1024},
+    },
+    "window 15, lighter BA": {"pairs": W15},
+    "window 8, lighter BA (the default)": {},
+}  # fmt: skip
+
+
+def speed_options(change: dict) -> BuildOptions:
+    """BuildOptions with `change` ({stage: {field: value}}) applied to the defaults."""
+    o = BuildOptions()
+    return replace(o, **{k: replace(getattr(o, k), **v) for k, v in change.items()})
+
+
+def part_speed(scene, work, truth, n=300, rows=None, on_row=None):
+    """The same photos built with each of SPEED_ROWS (`rows`: only those labels)."""
+    d, gcp, k = subset(scene, n, work)
+    out = []
+    for label, change in SPEED_ROWS.items():
+        if rows and label not in rows:
+            continue
+        load = [round(v, 2) for v in os.getloadavg()]
+        row = run(d, work / "b", gcp, speed_options(change), truth, label=f"{label} ({k})")
+        row["load_average_start"] = load
+        out.append(row)
+        if on_row:
+            on_row(out)
+    return out
 
 
 def part_grow(scene, work, truth, rebuild_row=None):
@@ -342,6 +407,29 @@ def part_merge(scene, work, truth, share=0.2):
     merged = grown_row(s, f"merged ({s.photos_given})", time.perf_counter() - t0, truth,
                        merge=rep.to_json())  # fmt: skip
     return {"overlap_photos": hi - lo, "a": rows["a"], "b": rows["b"], "merged": merged}
+
+
+def part_large(work, sizes=(150, 300, 600), scene: Path | None = None) -> dict:
+    """Build time by stage as the photo count doubles, on one building: the first 150,
+    300 and 600 photos (capture order) of the large hall (`scene generate --size large`,
+    rendered into data/scenes/large-1 when missing), default options."""
+    from pipeline.scene.generate import generate
+
+    scene = scene or ROOT / "data" / "scenes" / "large-1"
+    generate(scene, seed=1, size="large")
+    truth = truth_of(scene)
+    rows = []
+    for n in sizes:
+        load = [round(v, 2) for v in os.getloadavg()]
+        row = part_scaling(scene, work, truth, [n])[0]
+        row["load_average_start"] = load
+        rows.append(row)
+    base = rows[0]
+    for row in rows:  # cost against the first size, per photo: 1.0 is linear
+        k = row["photos"] / base["photos"]
+        row["wall_per_photo_vs_first"] = r(row["wall_s"] / (k * base["wall_s"]), 2)
+        row["cpu_per_photo_vs_first"] = r(row["cpu_s"]["total"] / (k * base["cpu_s"]["total"]), 2)
+    return {"scene": str(scene), "rows": rows}
 
 
 def part_fragments(work, scene: Path | None = None) -> dict:
@@ -482,9 +570,13 @@ def main() -> int:
     )
     ap.add_argument("--scene", default=str(ROOT / "data" / "scenes" / "full-1"))
     ap.add_argument(
-        "--parts", default="features,scaling,pairs,grow,sparse,merge,fragments,robust,datasets"
+        "--parts",
+        default="features,scaling,speed,large,pairs,grow,sparse,merge,fragments,robust,datasets",
     )
     ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
+    ap.add_argument("--speed-photos", type=int, default=300)
+    ap.add_argument("--large-sizes", default="150,300,600")
+    ap.add_argument("--speed-rows", help="';'-separated labels of the speed part's rows")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--keep-all", help="copy the bundle of the all-photos build here")
     args = ap.parse_args()
@@ -527,6 +619,21 @@ def main() -> int:
             elif part == "mapper":
                 results["mapper"] = part_mapper(scene, work, truth)
                 print(table(results["mapper"], MAIN_COLS))
+            elif part == "speed":
+                rows = args.speed_rows.split(";") if args.speed_rows else None
+
+                def keep_rows(done, rows=rows):
+                    results["speed"] = {"photos": args.speed_photos, "rows": done}
+                    save(results, out)
+
+                part_speed(scene, work, truth, args.speed_photos, rows, keep_rows)
+                print(table(results["speed"]["rows"], SPEED_COLS))
+            elif part == "large":
+                sizes = [int(x) for x in args.large_sizes.split(",")]
+                results["large"] = g = part_large(work, sizes)
+                cols = [*SPEED_COLS[:-2], ("wall/photo vs first", "wall_per_photo_vs_first"),
+                        ("cpu/photo vs first", "cpu_per_photo_vs_first"), *SPEED_COLS[-2:]]  # fmt: skip
+                print(table(g["rows"], cols))
             elif part == "grow":
                 every = [x for x in results.get("scaling", []) if x["photos"] == len(truth)]
                 g = part_grow(scene, work, truth, rebuild_row=(every or [None])[0])

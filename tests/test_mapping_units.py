@@ -247,3 +247,18 @@ def test_a_pair_that_cannot_reach_its_inliers_is_not_verified_and_gets_the_same_
             assert a.geometry is None and a.num_inliers == 0
             assert b.num_inliers < need
 
+
+def test_mapper_options_reach_colmap():
+    """MapperOptions' bundle-adjustment fields are what COLMAP's incremental pipeline gets:
+    by default the lighter global BA, and COLMAP's own settings when asked for."""
+    from pipeline.mapping.mapper import MapperOptions, _incremental_options
+
+    light = _incremental_options(MapperOptions())
+    assert light.ba_global_frames_ratio == pytest.approx(1.3)
+    assert light.ba_global_points_ratio == pytest.approx(1.3)
+    assert light.mapper.ba_global_ignore_redundant_points3D is True
+    colmap = _incremental_options(
+        MapperOptions(ba_global_ratio=1.1, ba_global_ignore_redundant_points=False)
+    )
+    assert colmap.ba_global_frames_ratio == pytest.approx(1.1)
+    assert colmap.mapper.ba_global_ignore_redundant_points3D is False

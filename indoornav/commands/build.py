@@ -27,7 +27,7 @@ def register(sub) -> None:
 
 
 def add_build_options(p) -> None:
-    p.add_argument("--window", type=int, default=None, help="sequential matching window (15)")
+    p.add_argument("--window", type=int, default=None, help="sequential matching window (8)")
     p.add_argument(
         "--pairs",
         choices=["windowed", "windowed+retrieval", "exhaustive"],

@@ -246,7 +246,7 @@ def merge_fragments(
         if len(models) <= 1 and set(images.names) <= main:
             break
         pairs = boundary_pairs(
-            images.names, main, images.similarity, matched, window=2 * options.pairs.window
+            images.names, main, images.similarity, matched, window=options.pairs.boundary_window
         )
         report.rounds = rnd + 1
         with timer.stage("merging"):

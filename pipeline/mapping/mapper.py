@@ -29,6 +29,13 @@ class MapperOptions:
     # the wrong place.
     abs_pose_min_num_inliers: int = 30
     init_min_num_inliers: int = 100
+    # Global bundle adjustment runs each time the model has grown by this factor (frames
+    # and points; COLMAP's default is 1.1) and leaves out points whose frames other points
+    # already constrain (COLMAP's ba_global_ignore_redundant_points3D, off by default): on
+    # full-1's first 300 photos mapping took 76 s against 127 s, every photo registered,
+    # the same points (48.8k) and camera error (bench_mapping.py --parts speed).
+    ba_global_ratio: float = 1.3
+    ba_global_ignore_redundant_points: bool = True
 
 
 def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = None):
@@ -40,6 +47,9 @@ def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = N
     p.min_model_size = o.min_model_size
     p.mapper.abs_pose_min_num_inliers = o.abs_pose_min_num_inliers
     p.mapper.init_min_num_inliers = o.init_min_num_inliers
+    p.ba_global_frames_ratio = o.ba_global_ratio
+    p.ba_global_points_ratio = o.ba_global_ratio
+    p.mapper.ba_global_ignore_redundant_points3D = o.ba_global_ignore_redundant_points
     p.extract_colors = True
     if image_names:
         p.image_names = list(image_names)

@@ -25,8 +25,15 @@ class PairMode(StrEnum):
 @dataclass(frozen=True)
 class PairOptions:
     mode: PairMode = PairMode.WINDOWED_RETRIEVAL
-    window: int = 15  # the study's window
+    # Each photo with the next 8 (the study's 15 matched 57% more pairs): on full-1's first
+    # 300 photos both gave one model of every photo, 48.7k against 48.8k points and the
+    # same camera error (0.85 / 0.77 cm median, 3.1 cm p95) in 112 s of matching against
+    # 152 s; retrieval covers the loops (bench_mapping.py --parts speed).
+    window: int = 8
     retrieval_k: int = 5  # loop-closure candidates per photo
+    # Fragment merging re-matches a photo outside the main model with the main model's
+    # photos this close in capture order (merge.boundary_pairs), twice the study's window.
+    boundary_window: int = 30
     # Below this many photos exhaustive matching costs about as much as windowed +
     # retrieval and is never worse, so small sets use it.
     exhaustive_below: int = 40
