@@ -409,7 +409,7 @@ def part_merge(scene, work, truth, share=0.2):
     return {"overlap_photos": hi - lo, "a": rows["a"], "b": rows["b"], "merged": merged}
 
 
-def part_large(work, sizes=(150, 300, 600), scene: Path | None = None) -> dict:
+def part_large(work, sizes=(150, 300, 600), scene: Path | None = None, on_row=None) -> dict:
     """Build time by stage as the photo count doubles, on one building: the first 150,
     300 and 600 photos (capture order) of the large hall (`scene generate --size large`,
     rendered into data/scenes/large-1 when missing), default options."""
@@ -424,11 +424,13 @@ def part_large(work, sizes=(150, 300, 600), scene: Path | None = None) -> dict:
         row = part_scaling(scene, work, truth, [n])[0]
         row["load_average_start"] = load
         rows.append(row)
-    base = rows[0]
-    for row in rows:  # cost against the first size, per photo: 1.0 is linear
-        k = row["photos"] / base["photos"]
-        row["wall_per_photo_vs_first"] = r(row["wall_s"] / (k * base["wall_s"]), 2)
-        row["cpu_per_photo_vs_first"] = r(row["cpu_s"]["total"] / (k * base["cpu_s"]["total"]), 2)
+        base = rows[0]
+        for x in rows:  # cost against the first size, per photo: 1.0 is linear
+            k = x["photos"] / base["photos"]
+            x["wall_per_photo_vs_first"] = r(x["wall_s"] / (k * base["wall_s"]), 2)
+            x["cpu_per_photo_vs_first"] = r(x["cpu_s"]["total"] / (k * base["cpu_s"]["total"]), 2)
+        if on_row:
+            on_row({"scene": str(scene), "rows": rows})
     return {"scene": str(scene), "rows": rows}
 
 
@@ -630,7 +632,12 @@ def main() -> int:
                 print(table(results["speed"]["rows"], SPEED_COLS))
             elif part == "large":
                 sizes = [int(x) for x in args.large_sizes.split(",")]
-                results["large"] = g = part_large(work, sizes)
+
+                def keep_large(g):
+                    results["large"] = g
+                    save(results, out)
+
+                results["large"] = g = part_large(work, sizes, on_row=keep_large)
                 cols = [*SPEED_COLS[:-2], ("wall/photo vs first", "wall_per_photo_vs_first"),
                         ("cpu/photo vs first", "cpu_per_photo_vs_first"), *SPEED_COLS[-2:]]  # fmt: skip
                 print(table(g["rows"], cols))

@@ -243,7 +243,7 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
 
     page.on("dialog", accept)
     page.goto(f"{svc_stack.base_url}/dashboard/maps/{a}{_signed_in(svc_stack)}")
-    page.wait_for_selector(f"#mergewith option[value='{b}']")
+    page.wait_for_selector(f"#mergewith option[value='{b}']", state="attached")
     assert page.locator(f"#mergewith option[value='{a}']").count() == 0  # not with itself
     page.select_option("#mergewith", b)
     page.fill("#mergeinto", b)  # one of the two: refused, nothing queued
@@ -272,5 +272,6 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
     job = httpx.get(
         f"{svc_stack.base_url}/v1/jobs/{job_id}", headers=svc_stack.operator_headers
     ).json()
-    assert (job["kind"], job["map_id"], job["state"]) == ("merge", "small-merged", "cancelled")
+    assert (job["kind"], job["map_id"]) == ("merge", "small-merged")
+    assert (job["state"], job["error"]) == ("failed", "cancelled by an operator"), job
     page.close()
