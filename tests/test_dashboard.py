@@ -35,6 +35,19 @@ def _rings(geom) -> list[list[list[float]]]:
             for ring in mapping(poly)["coordinates"]]  # fmt: skip
 
 
+def _page_accepting_dialogs(browser):
+    """A new page that accepts every confirm() and keeps what each asked."""
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    asked: list[str] = []
+
+    def accept(d):
+        asked.append(d.message)
+        d.accept()
+
+    page.on("dialog", accept)
+    return page, asked
+
+
 @pytest.fixture(scope="module")
 def browser():
     sync_api = pytest.importorskip("playwright.sync_api")
@@ -188,14 +201,7 @@ def test_dashboard_makes_an_earlier_version_current(browser, svc_stack, svc_vers
     button; after the operator confirms, the list marks it current and says who was
     current before."""
     map_id, (v1, v2) = svc_versioned_map("small-rollback-dashboard")
-    page = browser.new_page(viewport={"width": 1280, "height": 900})
-    asked = []
-
-    def accept(d):
-        asked.append(d.message)
-        d.accept()
-
-    page.on("dialog", accept)
+    page, asked = _page_accepting_dialogs(browser)
     page.goto(f"{svc_stack.base_url}/dashboard/maps/{map_id}{_signed_in(svc_stack)}")
     page.wait_for_selector("#versionlist")
     row = page.inner_text(f"#versionlist tbody[data-version='{v2}']")
@@ -234,14 +240,7 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
     tests run merges themselves)."""
     a, _ = svc_versioned_map("small-merge-a")
     b, _ = svc_versioned_map("small-merge-b")
-    page = browser.new_page(viewport={"width": 1280, "height": 900})
-    asked = []
-
-    def accept(d):
-        asked.append(d.message)
-        d.accept()
-
-    page.on("dialog", accept)
+    page, asked = _page_accepting_dialogs(browser)
     page.goto(f"{svc_stack.base_url}/dashboard/maps/{a}{_signed_in(svc_stack)}")
     page.wait_for_selector(f"#mergewith option[value='{b}']", state="attached")
     assert page.locator(f"#mergewith option[value='{a}']").count() == 0  # not with itself
