@@ -2,9 +2,12 @@
 10,000-photo mall needs by extrapolation (deploy/README.md quotes its output).
 
     python deploy/sizing.py REPORT.json [REPORT.json ...] [--photos 10000] [--cores 64]
+    python deploy/sizing.py bench/results/mapping.json      # its `large` rows
 
 A report is a published version's report.json (pipeline/mapping/build.py writes it): per
-stage, wall seconds and CPU seconds (the driver's, every thread, plus its Ray tasks'). CPU
+stage, wall seconds and CPU seconds (the driver's, every thread, plus its Ray tasks'). The
+mapping benchmark's results (bench/bench_mapping.py) count as one report per row of its
+`large` part: 150, 300 and 600 photos of one building, built one after another. CPU
 seconds are what is extrapolated: on a shared machine wall time says more about the
 neighbours than about the build.
 
@@ -49,8 +52,28 @@ class Measured:
         return self.cpu_s.get(stage, 0.0) / self.photos
 
 
-def load(path: Path) -> Measured:
+def load(path: Path) -> list[Measured]:
+    """The measurements in `path`: a build report (one), or the mapping benchmark's results
+    (one per row of its `large` part)."""
     r = json.loads(path.read_text())
+    if "large" in r and "rows" in r["large"]:
+        return [_bench_row(path, row) for row in r["large"]["rows"]]
+    return [_report(path, r)]
+
+
+def _bench_row(path: Path, row: dict) -> Measured:
+    return Measured(
+        source=f"{path}: large, {row['label']}",
+        photos=int(row["photos"]),
+        registered=row.get("registered"),
+        pairs=int(row.get("pairs_matched", 0)),
+        ray_cpus=0,
+        wall_s={k: float(v) for k, v in row["timings_s"].items()},
+        cpu_s={k: float(v) for k, v in row["cpu_s"].items()},
+    )
+
+
+def _report(path: Path, r: dict) -> Measured:
     if "mall" in r:  # tests/artifacts/deploy_cluster_report.json wraps the report
         r = r["mall"]["report"]
     if not r.get("cpu_s"):
@@ -191,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         help="reports of two sizes to fit the mapper's exponent from load-normalised wall times",
     )
     args = ap.parse_args(argv)
-    ms = [load(p) for p in args.reports]
+    ms = [m for p in args.reports for m in load(p)]
     fitted = wall_exponent(args.wall_reports) if args.wall_reports else None
     if fitted:
         print(f"mapper exponent from wall times: {fitted}")
