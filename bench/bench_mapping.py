@@ -18,6 +18,9 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
 - large: build time by stage at 150, 300 and 600 photos of the large hall (`--size large`,
   rendered into data/scenes/large-1 when missing), each size's cost per photo against
   the first's (1.0: linear);
+- seeds (not in the default parts): the defaults on the navigation benchmark's varied rooms
+  (`--seeds 11-17`, rendered by bench/navigation_scenes.py; they were chosen on full-1),
+  every photo, beside the maps built there with the defaults before; the worst seed;
 - grow: build the first half of the photos, grow with the second half, beside the full
   build's time;
 - sparse: every second photo of the first 120 built alone (a thin, uneven upload: its
@@ -434,6 +437,58 @@ def part_large(work, sizes=(150, 300, 600), scene: Path | None = None, on_row=No
     return {"scene": str(scene), "rows": rows}
 
 
+def part_seeds(work, seeds: list[int], on_row=None) -> dict:
+    """The defaults on rooms they were not chosen on (they were chosen on full-1): the
+    navigation benchmark's `varied` rooms (rendered by bench/navigation_scenes.py into
+    data/scenes/varied-N; missing ones are skipped), every photo with the scene's GCPs.
+    Beside each, the map that benchmark built of the same photos with the defaults before
+    (data/navbench/varied-N/map: window 15, COLMAP's global bundle adjustment, an earlier
+    run): its registered share and camera error compare, its time does not."""
+    rows = []
+    for seed in seeds:
+        scene = ROOT / "data" / "scenes" / f"varied-{seed}"
+        if not (scene / "ground_truth" / "gcp.csv").is_file():
+            print(f"  varied-{seed}: not rendered, skipped", file=sys.stderr)
+            continue
+        truth = truth_of(scene)
+        load = [round(v, 2) for v in os.getloadavg()]
+        d, gcp, _ = subset(scene, None, work)
+        row = run(d, work / "b", gcp, BuildOptions(), truth, label=f"varied-{seed}")
+        row["seed"], row["load_average_start"] = seed, load
+        old = ROOT / "data" / "navbench" / f"varied-{seed}" / "map"
+        if (old / "stats.json").is_file():
+            st = json.loads((old / "stats.json").read_text())
+            row["before_defaults"] = {
+                "bundle": str(old),
+                "registered": st["photos_registered"],
+                "registered_ratio": st["registered_ratio"],
+                "fragments": st["fragments"],
+                "points": st["points"],
+                "centre_error": centre_errors(str(old), truth),
+            }
+        rows.append(row)
+        if on_row:
+            on_row({"rows": rows, "worst": _worst(rows)})
+    return {"rows": rows, "worst": _worst(rows)}
+
+
+def _worst(rows: list[dict]) -> dict:
+    """The worst seed by each figure, with the defaults now and before."""
+    out = {}
+    for name, get in (("now", lambda x: x), ("before", lambda x: x.get("before_defaults"))):
+        got = [(x["label"], get(x)) for x in rows if get(x)]
+        if not got:
+            continue
+        out[name] = {
+            "registered_ratio_min": min(g["registered_ratio"] for _, g in got),
+            "fragments_max": max(g["fragments"] for _, g in got),
+            "centre_median_m_max": max(g["centre_error"]["median_m"] for _, g in got),
+            "centre_p95_m_max": max(g["centre_error"]["p95_m"] for _, g in got),
+            "seeds": len(got),
+        }
+    return out
+
+
 def part_fragments(work, scene: Path | None = None) -> dict:
     """The scene made to fragment (`scene generate --size tworooms`): two rooms joined by
     a bare corridor. Built from every photo; without the corridor's photos (a gap in the
@@ -578,6 +633,7 @@ def main() -> int:
     ap.add_argument("--sizes", default="75,150,300,0", help="0: all photos")
     ap.add_argument("--speed-photos", type=int, default=300)
     ap.add_argument("--large-sizes", default="150,300,600")
+    ap.add_argument("--seeds", default="11-17", help="part seeds: varied rooms, e.g. 11-17")
     ap.add_argument("--speed-rows", help="';'-separated labels of the speed part's rows")
     ap.add_argument("--out", default=str(RESULTS))
     ap.add_argument("--keep-all", help="copy the bundle of the all-photos build here")
@@ -641,6 +697,18 @@ def main() -> int:
                 cols = [*SPEED_COLS[:-2], ("wall/photo vs first", "wall_per_photo_vs_first"),
                         ("cpu/photo vs first", "cpu_per_photo_vs_first"), *SPEED_COLS[-2:]]  # fmt: skip
                 print(table(g["rows"], cols))
+            elif part == "seeds":
+
+                def keep_seeds(g):
+                    results["seeds"] = g
+                    save(results, out)
+
+                from navigation_scenes import parse_seeds
+
+                g = part_seeds(work, parse_seeds(args.seeds), on_row=keep_seeds)
+                results["seeds"] = g
+                print(table(g["rows"], SPEED_COLS))
+                print(json.dumps(g["worst"], indent=1))
             elif part == "grow":
                 every = [x for x in results.get("scaling", []) if x["photos"] == len(truth)]
                 g = part_grow(scene, work, truth, rebuild_row=(every or [None])[0])
