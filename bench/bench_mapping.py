@@ -13,7 +13,8 @@ Parts (each adds its section to bench/results/mapping.json, so they can run sepa
   the defaults before (window 15, COLMAP's global bundle adjustment); the same with the
   matcher before it skipped pairs with too few matches for their inliers; a window of 8
   with retrieval covering the loops; the global mapper; 1024 SIFT features; a lighter
-  global bundle adjustment; window 8 with the lighter one (the defaults now); each row
+  global bundle adjustment; window 8 with the lighter one (the defaults now); the same with
+  each global bundle adjustment repeated at most twice (COLMAP: five times); each row
   with the load average at its start and its bundle's size;
 - large: build time by stage at 150, 300 and 600 photos of the large hall (`--size large`,
   rendered into data/scenes/large-1 when missing), each size's cost per photo against
@@ -296,6 +297,7 @@ SPEED_ROWS = {
     },
     "window 15, lighter BA": {"pairs": W15},
     "window 8, lighter BA (the default)": {},
+    "window 8, lighter BA, 2 global refinements": {"mapper": {"ba_global_max_refinements": 2}},
 }  # fmt: skip
 
 

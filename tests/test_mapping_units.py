@@ -262,3 +262,8 @@ def test_mapper_options_reach_colmap():
     )
     assert colmap.ba_global_frames_ratio == pytest.approx(1.1)
     assert colmap.mapper.ba_global_ignore_redundant_points3D is False
+    assert light.ba_global_max_refinements == 5  # COLMAP's default
+    assert (
+        _incremental_options(MapperOptions(ba_global_max_refinements=2)).ba_global_max_refinements
+        == 2
+    )

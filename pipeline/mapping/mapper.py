@@ -36,6 +36,9 @@ class MapperOptions:
     # the same points (48.8k) and camera error (bench_mapping.py --parts speed).
     ba_global_ratio: float = 1.3
     ba_global_ignore_redundant_points: bool = True
+    # Each global bundle adjustment is repeated (after retriangulation) until the model
+    # changes less than COLMAP's threshold, at most this many times (COLMAP's default).
+    ba_global_max_refinements: int = 5
 
 
 def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = None):
@@ -50,6 +53,7 @@ def _incremental_options(o: MapperOptions, image_names: Sequence[str] | None = N
     p.ba_global_frames_ratio = o.ba_global_ratio
     p.ba_global_points_ratio = o.ba_global_ratio
     p.mapper.ba_global_ignore_redundant_points3D = o.ba_global_ignore_redundant_points
+    p.ba_global_max_refinements = o.ba_global_max_refinements
     p.extract_colors = True
     if image_names:
         p.image_names = list(image_names)
