@@ -172,6 +172,13 @@ class FloorplanParams:
     # Obstacle outlines grow by this much (m): points sample a surface, so the hull of the
     # samples lies inside the true outline by about the sample spacing.
     obstacle_margin_m: float = 0.0
+    # The concave hull runs through the centres of the points' grid_m cells, which lie
+    # within half a cell of the points on either side: the hull of the centres is the
+    # points' hull, and it grows by this many cells. 0.5 (to the cells' sides) made every
+    # outline half a cell too fat: on varied-11..15, 2.1-3.3 m^2 of false obstacle a room
+    # lay within 5 cm of true furniture while the points themselves lay within it; 0 gave
+    # obstacle IoU 0.604 -> 0.624 (mean), the same crossings, coverage and worst routes.
+    hull_pad_cells: float = 0.0
     # Room outline: concave hull ratio of the wall points and camera centres.
     # Room outline: concave hull whose edges are at most this long (m). Walls of a photo
     # map are sampled only where they have texture (posters, shelves), so the outline must
@@ -920,7 +927,7 @@ def _outline(members: np.ndarray, heights: np.ndarray, room: Polygon, p: Floorpl
         members = members[_kth_neighbor_distance(tree, members, p.trim_min) <= p.trim_radius_m]
     cell_pts, _, _ = _grid_cells(members, p.grid_m)
     hull = shapely.concave_hull(shapely.multipoints(cell_pts), ratio=p.hull_ratio)
-    pad = p.grid_m / 2  # half a cell: cells are centres of grid_m squares
+    pad = p.hull_pad_cells * p.grid_m  # cells are centres of grid_m squares
     if float(np.percentile(heights, 95)) <= p.low_hull_m:
         # Furniture: the points themselves, not their cells: a convex hull needs no
         # binning, and the half cell it would add lengthened full-1's worst route by 0.3%.
