@@ -191,6 +191,14 @@ class FloorplanParams:
     room_wall_support: float = 0.5
     # Points within this distance of the room outline are wall (m).
     wall_band_m: float = 0.15
+    # ... measured from the wall surface too (the outline moved in by the median depth of
+    # the band's points), not only from the outline, which the outermost samples push
+    # 0.1 m or more beyond the wall: points 0.05-0.15 m before the surface were furniture,
+    # and strips along the walls became obstacles. On varied-11..15: obstacle IoU 0.624
+    # -> 0.666 (mean), 0.560 -> 0.597 (worst), walkable precision worst 0.990 -> 0.984,
+    # least coverage and crossings unchanged (varied-14's 0.56 -> 0.93). False: the band
+    # from the outline alone.
+    wall_band_at_surface: bool = True
     # Free-floor slivers narrower than twice this are removed (m): nobody walks there and
     # they come from gaps between an obstacle and the wall behind it.
     sliver_m: float = 0.1
@@ -850,7 +858,7 @@ def obstacle_points(
     room moved in to the wall surface; counts). Floor points (below `floor_height_m`, and below
     `camera_floor_height_m` within `camera_clear_radius_m` of a camera: the
     photographer stood there), ceiling points, points above `max_obstacle_height_m`, wall
-    points (within `wall_band_m` of the outline) and sparse ones (fewer than
+    points (within `wall_band_m` of the outline or of the wall surface) and sparse ones (fewer than
     `min_neighbors` others within `density_radius_m` in plan) cannot."""
     floor = y < p.floor_height_m
     not_ceiling = y < ceiling - p.ceiling_margin_m
@@ -870,10 +878,14 @@ def obstacle_points(
     dist_to_ring = np.full(len(xz), np.inf)
     dist_to_ring[cand] = shapely.distance(room.exterior, shapely.points(xz[cand]))
     wall = cand & (dist_to_ring <= p.wall_band_m)
-    cand &= ~wall
-    stats["wall_points"] = int(wall.sum())
     wall_depth = float(np.median(dist_to_ring[wall])) if wall.any() else 0.0
     room = _largest(_as_polygon(room.buffer(-wall_depth, join_style="mitre")))
+    if p.wall_band_at_surface and wall.any():
+        near = cand & ~wall
+        d_in = shapely.distance(room.exterior, shapely.points(xz[near]))
+        wall[np.flatnonzero(near)[d_in <= p.wall_band_m]] = True
+    cand &= ~wall
+    stats["wall_points"] = int(wall.sum())
     stats["wall_inset_m"] = round(wall_depth, 3)
     idx = np.flatnonzero(cand)
     if len(idx):
