@@ -339,10 +339,12 @@ def test_obstacle_points_keeps_furniture_only():
     )
 
 
-def test_obstacle_points_wall_band_is_measured_from_the_wall_surface():
+def test_obstacle_points_wall_band_from_the_wall_surface():
     """Stray samples 0.1 m beyond a wall push the outline out; the wall itself (x = 0 here)
-    is where its samples are dense. A poster's points scattered up to 0.14 m in front of
-    the surface are wall, not furniture; a cabinet 0.4 m deep against it still is."""
+    is where its samples are dense. With `wall_band_at_surface` (off by default) a
+    poster's points scattered up to 0.14 m in front of the surface are wall, not
+    furniture, and a cabinet 0.4 m deep against it still is; by default (the band from
+    the outline alone) the relief beyond 0.15 m of the outline is furniture."""
     rng = np.random.default_rng(7)
     outline = box(-0.1, 0, 10, 6)  # the hull through the strays, 0.1 m outside the wall
     cam_xz = np.array([[5.0, 3.0]])
@@ -360,15 +362,15 @@ def test_obstacle_points_wall_band_is_measured_from_the_wall_surface():
     pts = np.vstack(list(groups.values()))
     label = np.repeat(list(groups), [len(g) for g in groups.values()])
     among = np.ones(len(pts), bool)
+    on = dataclasses.replace(P, wall_band_at_surface=True)
     cand, room_in, stats = obstacle_points(pts[:, [0, 2]], pts[:, 1], among, cam_xz, outline,
-                                           3.0, P)  # fmt: skip
+                                           3.0, on)  # fmt: skip
     got = {k: float(cand[label == k].mean()) for k in groups}
     assert got == {"wall": 0.0, "poster_relief": 0.0, "cabinet_front": 1.0}
     assert stats["wall_inset_m"] == pytest.approx(0.11, abs=0.02)  # moved in to the wall
-    # From the outline alone (the band before), the relief beyond 0.15 m of it was furniture.
-    old = dataclasses.replace(P, wall_band_at_surface=False)
-    cand_old, _, _ = obstacle_points(pts[:, [0, 2]], pts[:, 1], among, cam_xz, outline, 3.0, old)
-    assert cand_old[label == "poster_relief"].mean() > 0.2
+    cand_def, _, _ = obstacle_points(pts[:, [0, 2]], pts[:, 1], among, cam_xz, outline, 3.0, P)
+    assert cand_def[label == "poster_relief"].mean() > 0.2
+    assert cand_def[label == "cabinet_front"].all() and not cand_def[label == "wall"].any()
 
 
 # --- 7: clusters -----------------------------------------------------------------------------

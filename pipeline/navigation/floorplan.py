@@ -191,14 +191,14 @@ class FloorplanParams:
     room_wall_support: float = 0.5
     # Points within this distance of the room outline are wall (m).
     wall_band_m: float = 0.15
-    # ... measured from the wall surface too (the outline moved in by the median depth of
-    # the band's points), not only from the outline, which the outermost samples push
-    # 0.1 m or more beyond the wall: points 0.05-0.15 m before the surface were furniture,
-    # and strips along the walls became obstacles. On varied-11..15: obstacle IoU 0.624
-    # -> 0.666 (mean), 0.560 -> 0.597 (worst), walkable precision worst 0.990 -> 0.984,
-    # least coverage and crossings unchanged (varied-14's 0.56 -> 0.93). False: the band
-    # from the outline alone.
-    wall_band_at_surface: bool = True
+    # True: measured from the wall surface too (the outline moved in by the median depth
+    # of the band's points), not only from the outline, which the outermost samples push
+    # 0.1 m or more beyond the wall, so that points 0.05-0.15 m before the surface are wall.
+    # Off: chosen on varied-11..15 (obstacle IoU 0.624 -> 0.666 mean, 0.560 -> 0.597
+    # worst, coverage and crossings the same), it failed on the report rooms varied-16..20:
+    # obstacle IoU 0.647 -> 0.667 (worst 0.577 -> 0.611), but varied-17's low cabinet
+    # against a wall lost the top points that gave it depth (covered 0.87 -> 0.46).
+    wall_band_at_surface: bool = False
     # Free-floor slivers narrower than twice this are removed (m): nobody walks there and
     # they come from gaps between an obstacle and the wall behind it.
     sliver_m: float = 0.1
