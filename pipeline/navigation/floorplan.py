@@ -858,8 +858,8 @@ def obstacle_points(
     room moved in to the wall surface; counts). Floor points (below `floor_height_m`, and below
     `camera_floor_height_m` within `camera_clear_radius_m` of a camera: the
     photographer stood there), ceiling points, points above `max_obstacle_height_m`, wall
-    points (within `wall_band_m` of the outline or of the wall surface) and sparse ones (fewer than
-    `min_neighbors` others within `density_radius_m` in plan) cannot."""
+    points (within `wall_band_m` of the outline; with `wall_band_at_surface` also of the
+    wall surface) and sparse ones (fewer than `min_neighbors` others within `density_radius_m` in plan) cannot."""
     floor = y < p.floor_height_m
     not_ceiling = y < ceiling - p.ceiling_margin_m
     near_cam = np.zeros(len(xz), bool)
