@@ -859,7 +859,8 @@ def obstacle_points(
     `camera_floor_height_m` within `camera_clear_radius_m` of a camera: the
     photographer stood there), ceiling points, points above `max_obstacle_height_m`, wall
     points (within `wall_band_m` of the outline; with `wall_band_at_surface` also of the
-    wall surface) and sparse ones (fewer than `min_neighbors` others within `density_radius_m` in plan) cannot."""
+    wall surface) and sparse ones (fewer than `min_neighbors` others within
+    `density_radius_m` in plan) cannot."""
     floor = y < p.floor_height_m
     not_ceiling = y < ceiling - p.ceiling_margin_m
     near_cam = np.zeros(len(xz), bool)
