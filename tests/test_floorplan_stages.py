@@ -398,6 +398,27 @@ def test_cluster_obstacles_splits_clusters_a_metre_apart():
     assert cluster_obstacles(xz[: P.min_points - 1], y[: P.min_points - 1], None, room, P) == []
 
 
+def test_cluster_outline_of_a_tall_cluster_is_the_hull_of_its_points():
+    """A shelf's points (taller than low_hull_m: the concave hull through 5 cm cell
+    centres) fill its 2.0 x 0.4 m footprint. A cell centre lies within half a cell of its
+    points, inside or outside the face depending on where the face falls in its cell: over
+    faces at every offset the outline keeps to the points' footprint; grown by half a cell
+    all round (`hull_pad_cells` 0.5, the rule before) it is about 12% too large."""
+    rng = np.random.default_rng(8)
+    room = box(0, 0, 10, 6)
+    ratio = {0.0: [], 0.5: []}
+    for off in np.arange(0.0, 0.05, 0.00625):  # the face at 8 positions within a cell
+        shelf = box(3.0 + off, 2.0 + off, 5.0 + off, 2.4 + off)
+        xz = _rect_pts(rng, *shelf.bounds, 2000)
+        y = rng.uniform(0.1, 2.0, len(xz))
+        for pad in ratio:
+            (o,) = cluster_obstacles(xz, y, None, room, dataclasses.replace(P, hull_pad_cells=pad))
+            ratio[pad].append(o.polygon.area / shelf.area)
+            assert o.polygon.symmetric_difference(shelf).area < 0.25 * shelf.area
+    assert np.mean(ratio[0.0]) == pytest.approx(1.0, abs=0.04)
+    assert np.mean(ratio[0.5]) > 1.08
+
+
 def test_cluster_obstacles_low_cluster_gets_its_convex_hull():
     rng = np.random.default_rng(7)
     room = box(0, 0, 10, 6)
