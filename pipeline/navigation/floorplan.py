@@ -174,7 +174,8 @@ class FloorplanParams:
     obstacle_margin_m: float = 0.0
     # The concave hull runs through the centres of the points' grid_m cells, which lie
     # within half a cell of the points on either side: the hull of the centres is the
-    # points' hull, and it grows by this many cells. 0.5 (to the cells' sides) made every
+    # points' hull to within half a cell (on average over where a face falls in its cell,
+    # at it), and it grows by this many cells. 0.5 (to the cells' sides) made every
     # outline half a cell too fat: on varied-11..15, 2.1-3.3 m^2 of false obstacle a room
     # lay within 5 cm of true furniture while the points themselves lay within it; 0 gave
     # obstacle IoU 0.604 -> 0.624 (mean), the same crossings, coverage and worst routes.
