@@ -403,7 +403,7 @@ def test_cluster_outline_of_a_tall_cluster_is_the_hull_of_its_points():
     centres) fill its 2.0 x 0.4 m footprint. A cell centre lies within half a cell of its
     points, inside or outside the face depending on where the face falls in its cell: over
     faces at every offset the outline keeps to the points' footprint; grown by half a cell
-    all round (`hull_pad_cells` 0.5, the rule before) it is about 12% too large."""
+    all round (`hull_pad_cells` 0.5, the rule before) it is about 11% too large."""
     rng = np.random.default_rng(8)
     room = box(0, 0, 10, 6)
     ratio = {0.0: [], 0.5: []}
