@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import socket
@@ -218,6 +219,7 @@ DATASETS = ROOT.parent / "shared" / "datasets"
 # embedded development defaults).
 SVC_UPLOAD_TOKEN = "test-upload-token-4f9a2c7e"
 SVC_OPERATOR_TOKEN = "test-operator-token-8b1d6e3f"
+SVC_QUEUE = "indoornav"  # the default queue, which the gateway sends to
 
 
 class SvcStack:
@@ -259,6 +261,26 @@ class SvcStack:
             "build", map_id, msg, job_id=job_id
         )
         return job_id
+
+    @contextlib.contextmanager
+    def worker_paused(self) -> Iterator[None]:
+        """The stack's worker takes no new job inside the block (Celery's remote control:
+        cancel_consumer, then add_consumer): a job queued in it stays queued until the block
+        ends, whatever the machine's speed."""
+        from contracts.queue import make_celery
+        from contracts.settings import Settings
+
+        app = make_celery(Settings(redis_url=self.env["INDOORNAV_REDIS_URL"]))
+        dest = [self.worker_name]  # the reply of one worker ends the wait
+        replies = app.control.cancel_consumer(SVC_QUEUE, destination=dest, reply=True,
+                                              timeout=120)  # fmt: skip
+        assert replies, f"the worker did not answer cancel_consumer:\n{self.tail('worker')}"
+        try:
+            yield
+        finally:
+            replies = app.control.add_consumer(SVC_QUEUE, destination=dest, reply=True,
+                                               timeout=120)  # fmt: skip
+            assert replies, f"the worker did not answer add_consumer:\n{self.tail('worker')}"
 
     def tail(self, name: str, n: int = 40) -> str:
         lines = self.logs[name].read_text(errors="replace").splitlines()
@@ -318,7 +340,7 @@ def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
     with open(logs["worker"], "wb") as wlog, open(logs["gateway"], "wb") as glog:
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "workers.celery_app:app", "worker",
-             "--pool", "solo", "-Q", "indoornav", "-n", f"test-{os.getpid()}@%h",
+             "--pool", "solo", "-Q", SVC_QUEUE, "-n", f"test-{os.getpid()}@%h",
              "--without-gossip", "--without-mingle", "-l", "INFO"],
             cwd=ROOT, env=env, stdout=wlog, stderr=subprocess.STDOUT,
         ))  # fmt: skip
@@ -333,6 +355,7 @@ def svc_stack(redis_url, s3_endpoint, tmp_path_factory) -> Iterator[SvcStack]:
     stack = SvcStack(f"http://127.0.0.1:{port}", env, logs)
     stack.gateway_tmp = d / "gateway-tmp"
     stack.pids = {"worker": procs[0].pid, "gateway": procs[1].pid}
+    stack.worker_name = f"test-{os.getpid()}@{socket.gethostname()}"  # what -n expands to
     try:
         wait_port(port, procs[1], "gateway")
         httpx.get(stack.base_url + "/healthz", timeout=10).raise_for_status()

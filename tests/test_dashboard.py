@@ -237,7 +237,8 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
     """The map page's merge form: another map and a new id; an id that is taken is refused
     with the API's reason and queues nothing; a new id queues the merge job and opens its
     page, where the operator can follow or cancel it (cancelled here: the API and worker
-    tests run merges themselves)."""
+    tests run merges themselves). The worker takes no job meanwhile, so the merge is still
+    queued when it is cancelled; then it drops the job."""
     a, _ = svc_versioned_map("small-merge-a")
     b, _ = svc_versioned_map("small-merge-b")
     page, asked = _page_accepting_dialogs(browser)
@@ -258,16 +259,25 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
         f"{svc_stack.base_url}/v1/jobs?map=small-merged", headers=svc_stack.operator_headers
     )
     assert jobs.json()["jobs"] == []
-    page.fill("#mergeinto", "small-merged")
-    page.click("#mergeform button")
-    page.wait_for_url("**/dashboard/jobs/*", timeout=20_000)
-    job_id = page.url.rsplit("/", 1)[1]
-    page.wait_for_selector("[data-state]")
-    assert "merge" in page.inner_text("main") and "small-merged" in page.inner_text("main")
-    assert len(asked) == 2 and f"Merge {a} and {b} into the new map small-merged" in asked[1]
-    page.screenshot(path=ARTIFACTS / "dashboard_merge_job.png", full_page=True)
-    page.click("#cancel")
-    page.wait_for_function("() => document.getElementById('control').textContent === 'cancelled'")
+    with svc_stack.worker_paused():
+        page.fill("#mergeinto", "small-merged")
+        page.click("#mergeform button")
+        page.wait_for_url("**/dashboard/jobs/*", timeout=20_000)
+        job_id = page.url.rsplit("/", 1)[1]
+        page.wait_for_selector("[data-state='queued']")
+        assert "merge" in page.inner_text("main") and "small-merged" in page.inner_text("main")
+        assert len(asked) == 2 and f"Merge {a} and {b} into the new map small-merged" in asked[1]
+        page.screenshot(path=ARTIFACTS / "dashboard_merge_job.png", full_page=True)
+        page.click("#cancel")
+        # the note stays through the page's rebuild, beside the job's new state
+        page.wait_for_function(
+            "() => document.querySelector(\"[data-state='failed']\")"
+            " && document.getElementById('control').textContent === 'cancelled'"
+        )
+        assert "cancelled by an operator" in page.inner_text("#error")
+        page.wait_for_timeout(1500)  # three more polls: the note is still there
+        assert page.inner_text("#control") == "cancelled" and not page.is_visible("#cancel")
+        page.screenshot(path=ARTIFACTS / "dashboard_merge_cancelled.png", full_page=True)
     job = httpx.get(
         f"{svc_stack.base_url}/v1/jobs/{job_id}", headers=svc_stack.operator_headers
     ).json()
