@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.localization.index import MapIndex, bow_vector, vlad_vector
+from pipeline.nearest import mutual_best
 
 
 @dataclass(frozen=True)
@@ -66,16 +67,15 @@ def _match_block(
     rows = np.arange(len(q))
     first = np.argmax(sim, axis=1)
     s1 = sim[rows, first]
+    mutual = mutual_best(sim, first) if opts.cross_check else None
     # Second best: mask the best in place (cheaper than a partition of every row).
     sim[rows, first] = -2.0
     s2 = np.max(sim, axis=1)
-    sim[rows, first] = s1
     d1 = np.arccos(np.clip(s1, -1.0, 1.0))
     d2 = np.arccos(np.clip(s2, -1.0, 1.0))
     ok = (d1 < opts.max_distance) & (d1 < opts.max_ratio * d2)
-    if opts.cross_check:
-        best_q = np.argmax(sim, axis=0)
-        ok &= best_q[first] == rows
+    if mutual is not None:
+        ok &= mutual
     qi = rows[ok]
     return qi.astype(np.int64), first[ok].astype(np.int64), d1[ok].astype(np.float32)
 
@@ -130,13 +130,13 @@ def top_two(index: MapIndex, desc_u8: np.ndarray, points: np.ndarray) -> TopTwo:
     rows = np.arange(n)
     first = np.argmax(sim, axis=1)
     s1 = sim[rows, first]
-    best_q = np.argmax(sim, axis=0)
+    mutual = mutual_best(sim, first)
     if sim.shape[1] > 1:
         sim[rows, first] = -2.0
         s2 = np.max(sim, axis=1)
     else:
         s2 = np.full(n, -2.0, np.float32)
-    return TopTwo(s1, s2, points[first].astype(np.int64), best_q[first] == rows)
+    return TopTwo(s1, s2, points[first].astype(np.int64), mutual)
 
 
 def merge_top_two(parts: list[TopTwo], opts: MatchOptions) -> Matches:

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline import parallel
+from pipeline.nearest import mutual_best
 
 Pair = tuple[int, int]
 
@@ -77,17 +78,12 @@ def mutual_ratio_matches(
     rows = np.arange(len(d1))
     j_best = np.argmax(s, axis=1)
     best = s[rows, j_best]
+    mutual = mutual_best(s, j_best)
     s[rows, j_best] = -np.inf
     second = s.max(axis=1)
-    s[rows, j_best] = best  # restore for the column-wise argmax
-    i_best = np.argmax(s, axis=0)
     a_best = np.arccos(np.clip(best, -1.0, 1.0))
     a_second = np.arccos(np.clip(second, -1.0, 1.0))
-    ok = (
-        (i_best[j_best] == rows)
-        & (a_best <= max_distance)
-        & (a_best < max_ratio * np.maximum(a_second, 1e-9))
-    )
+    ok = mutual & (a_best <= max_distance) & (a_best < max_ratio * np.maximum(a_second, 1e-9))
     return np.stack([rows[ok], j_best[ok]], axis=1).astype(np.uint32)
 
 
