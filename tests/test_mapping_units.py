@@ -115,6 +115,34 @@ def test_retrieval_ranks_the_same_place_first(tmp_path):
     assert back.names == idx.names and np.allclose(back.vectors, idx.vectors)
 
 
+def test_retrieval_words_are_as_good_as_scipys_kmeans():
+    """The vocabulary's k-means (BLAS distances): separated blobs give one word each; on
+    SIFT-like data its within-cluster error is no worse than scipy's kmeans2 (the
+    implementation before) from the same k-means++ seeding rule; the same seed, the same
+    words."""
+    from scipy.cluster.vq import kmeans2
+
+    from pipeline.mapping.retrieval import _as_float, kmeans
+
+    rng = np.random.default_rng(7)
+    centres = rng.normal(size=(8, 16)).astype(np.float32) * 10
+    blobs = np.concatenate([c + rng.normal(scale=0.1, size=(200, 16)) for c in centres])
+    words = kmeans(blobs.astype(np.float32), 8, 15, np.random.default_rng(0))
+    nearest = np.linalg.norm(centres[:, None] - words[None], axis=2).min(axis=1)
+    assert nearest.max() < 0.1
+
+    data = _as_float(rng.integers(0, 120, (6000, 128)).astype(np.uint8))
+
+    def error(c):
+        d2 = (data * data).sum(1)[:, None] - 2 * data @ c.T + (c * c).sum(1)[None]
+        return float(np.maximum(d2, 0).min(axis=1).sum())
+
+    ours = kmeans(data, 32, 15, np.random.default_rng(1))
+    theirs, _ = kmeans2(data, 32, iter=15, minit="++", seed=1)
+    assert error(ours) <= 1.01 * error(theirs)
+    assert np.array_equal(ours, kmeans(data, 32, 15, np.random.default_rng(1)))
+
+
 def test_up_floor_alignment_of_a_tilted_model():
     """Cameras of a walk at 1.5 m in a frame rotated and scaled at random: the alignment
     brings +Y up, the floor to 0 and the camera height to the assumed 1.5 m."""

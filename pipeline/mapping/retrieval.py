@@ -19,6 +19,45 @@ SAMPLE_PER_IMAGE = 300  # descriptors per photo used to learn the words
 MAX_SAMPLE = 60_000
 
 
+KMEANS_ITERATIONS = 15
+
+
+def kmeans(data: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """(k, D) centres of the (N, D) float32 rows: k-means++ seeding, then Lloyd's
+    iterations, every distance as a matrix product (BLAS). scipy's kmeans2 computes them
+    one by one: on 60,000 descriptors and 64 words it took 17 s of one core, the whole
+    retrieval stage of a 300-photo build; this takes a fraction of a second
+    (bench/results/matching.json). An emptied cluster keeps its centre."""
+    data = np.ascontiguousarray(data, np.float32)
+    n = len(data)
+    sq = np.einsum("ij,ij->i", data, data)
+
+    def sq_dist(c: np.ndarray) -> np.ndarray:  # (n,) squared distances to one centre
+        return np.maximum(sq - 2.0 * (data @ c) + float(c @ c), 0.0)
+
+    centres = np.empty((k, data.shape[1]), np.float32)
+    centres[0] = data[rng.integers(n)]
+    d2 = sq_dist(centres[0])
+    for c in range(1, k):
+        total = float(d2.sum())
+        pick = rng.choice(n, p=d2 / total) if total > 0 else rng.integers(n)
+        centres[c] = data[pick]
+        d2 = np.minimum(d2, sq_dist(centres[c]))
+    for _ in range(iterations):
+        # nearest centre: the largest x.c - |c|^2 / 2
+        assign = np.argmax(data @ centres.T - 0.5 * np.einsum("ij,ij->i", centres, centres), axis=1)
+        order = np.argsort(assign, kind="stable")
+        counts = np.bincount(assign, minlength=k)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        full = counts > 0
+        sums = np.add.reduceat(data[order], starts[full], axis=0)
+        moved = sums / counts[full, None]
+        if np.array_equal(moved, centres[full]):
+            break
+        centres[full] = moved
+    return centres
+
+
 def _as_float(desc: np.ndarray) -> np.ndarray:
     d = desc.astype(np.float32)
     d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
@@ -33,8 +72,6 @@ class RetrievalIndex:
 
     @classmethod
     def learn(cls, descriptors: list[np.ndarray], seed: int = 0) -> RetrievalIndex:
-        from scipy.cluster.vq import kmeans2
-
         rng = np.random.default_rng(seed)
         per = max(20, min(SAMPLE_PER_IMAGE, MAX_SAMPLE // max(1, len(descriptors))))
         sample = []
@@ -43,7 +80,7 @@ class RetrievalIndex:
             sample.append(d[take])
         data = _as_float(np.concatenate(sample))
         k = min(NUM_WORDS, max(2, len(data) // 20))
-        words, _ = kmeans2(data, k, iter=15, minit="++", seed=seed)
+        words = kmeans(data, k, KMEANS_ITERATIONS, rng)
         return cls(words.astype(np.float32), [], np.zeros((0, k * 128), np.float32))
 
     def describe(self, desc: np.ndarray) -> np.ndarray:
