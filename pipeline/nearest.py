@@ -4,8 +4,9 @@ A matcher keeps a pair (i, j) when j is row i's nearest column and i is column j
 row. The second half is usually written `np.argmax(sim, axis=0)[j] == i`, but numpy's
 argmax along axis 0 of a C-ordered matrix walks it column by column: on a 2048 x 2048
 float32 similarity matrix it took 38 ms of CPU, against 1 ms for `max` along the same axis
-and 15 ms for the matrix product itself (numpy 2.4, one core; bench/bench_matching.py).
-`max` along axis 0 answers the same question.
+and 15 ms for the matrix product itself (numpy 2.4, one core). `max` along axis 0 answers
+the same question: a whole window pair of map building then takes 37 instead of 96 ms
+(bench/bench_matching.py, bench/results/matching.json).
 """
 
 from __future__ import annotations

@@ -25,9 +25,9 @@ KMEANS_ITERATIONS = 15
 def kmeans(data: np.ndarray, k: int, iterations: int, rng: np.random.Generator) -> np.ndarray:
     """(k, D) centres of the (N, D) float32 rows: k-means++ seeding, then Lloyd's
     iterations, every distance as a matrix product (BLAS). scipy's kmeans2 computes them
-    one by one: on 60,000 descriptors and 64 words it took 17 s of one core, the whole
-    retrieval stage of a 300-photo build; this takes a fraction of a second
-    (bench/results/matching.json). An emptied cluster keeps its centre."""
+    one by one: on 60,000 descriptors and 64 words it took 17.8 s of one core, the whole
+    retrieval stage of a 300-photo build; this takes 1-2.3 s, with the same error
+    (bench/results/matching.json `retrieval_words`). An emptied cluster keeps its centre."""
     data = np.ascontiguousarray(data, np.float32)
     n = len(data)
     sq = np.einsum("ij,ij->i", data, data)
