@@ -46,6 +46,7 @@ from pipeline.mapping.mapper import MapperOptions, registered_names, run_mapper
 from pipeline.mapping.matching import MatchOptions, PairResult, match_pairs, write_to_database
 from pipeline.mapping.merge import MergeReport, boundary_pairs
 from pipeline.mapping.pairs import PairOptions, select_pairs
+from pipeline.mapping.point_join import PointJoinOptions, join_by_points
 from pipeline.mapping.retrieval import RetrievalIndex
 
 STAGES = ("features", "retrieval", "matching", "mapping", "merging", "georeferencing", "bundle")
@@ -64,6 +65,7 @@ class BuildOptions:
     georef: GeorefOptions = field(default_factory=GeorefOptions)
     camera: dbm.CameraSpec | None = None  # known intrinsics instead of EXIF
     merge_rounds: int = 2  # 0 disables merging
+    point_join: PointJoinOptions = field(default_factory=PointJoinOptions)
     localization_index: bool = True  # build pipeline.localization.index when present
 
 
@@ -233,9 +235,10 @@ def merge_fragments(
     options: BuildOptions,
     timer: Timer,
 ) -> tuple[list, MergeReport]:
-    """Re-match across fragment boundaries and continue the largest model (merge.py), until
-    every photo of `images` is in it or `options.merge_rounds` are done. `matched`: the
-    pairs matched so far, updated."""
+    """Re-match across fragment boundaries, join the fragments the matches place
+    (point_join.py) and continue the largest model (merge.py), until every photo of
+    `images` is in it or `options.merge_rounds` are done. `matched`: the pairs matched so
+    far, updated."""
     # COLMAP lets models overlap (max_model_overlap): one whose photos are in the main model
     # already is no fragment
     models = _drop_covered(models)
@@ -255,20 +258,36 @@ def merge_fragments(
             matched.update(pairs)
             report.pairs_added += len(pairs)
             report.verified_added += verified
+            models, joined = join_by_points(ws.db, models, options.point_join)
+            report.joined_by_points += [j.to_json() for j in joined]
             # Continuing the model costs a global bundle adjustment; it is only worth it
-            # when some outside photo now has a link strong enough to register from.
+            # when a fragment was joined (to adjust across the seam) or some outside photo
+            # now has a link strong enough to register from.
             strong = options.mapper.abs_pose_min_num_inliers
-            if not _links_out(results, images.names, main, strong):
+            if not joined and not _links_out(results, images.names, main, strong):
                 break
             before = models[0].num_reg_images()
             new_models = continue_model(models[0], ws, ws.work / f"merge{rnd}", options.mapper)
         if new_models and new_models[0].num_reg_images() >= before:
-            models = _drop_covered(new_models)
-        if models[0].num_reg_images() == before and verified == 0:
+            models = _drop_covered(_with_fragments(new_models, models[1:]))
+        if models[0].num_reg_images() == before and verified == 0 and not joined:
             break
     report.fragments_after = len(models)
     report.registered_after = models[0].num_reg_images()
     return models, report
+
+
+def _with_fragments(new_models: list, fragments: list) -> list:
+    """The continued mapper's models and the fragments it did not take in: the mapper
+    returns the model it continued and the models it could start anew from the photos
+    left, so a fragment it neither absorbed nor rebuilt would otherwise be lost."""
+    known = set().union(*(registered_names(m) for m in new_models))
+    left = []
+    for m in fragments:
+        names = registered_names(m)
+        if len(names - known) >= max(2, len(names) // 2):
+            left.append(m)
+    return [*new_models, *sorted(left, key=lambda m: m.num_reg_images(), reverse=True)]
 
 
 def _links_out(results: list[PairResult], names: list[str], main: set[str], strong: int) -> bool:

@@ -5,16 +5,19 @@ the pieces. When the mapper returns several models (or leaves photos out), we
 1. re-match across the fragments' boundaries: every photo outside the largest model is
    matched with its most similar photos inside it (global descriptors) and with its
    capture-order neighbours over a doubled window, skipping pairs already matched;
-2. continue the largest model with those matches: the incremental mapper registers the
+2. join every fragment whose photos' verified matches with the largest model's photos link
+   enough 3D points of both (point_join.py): a similarity moves it onto the largest model;
+3. continue the largest model with those matches: the incremental mapper registers the
    other fragments' photos into it one by one and bundle-adjusts, which aligns and merges
-   them in one frame (their old poses are not needed: they come from the same matches).
+   them in one frame (their old poses are not needed: they come from the same matches),
+   and retriangulates across the seams of the joined ones.
 The number of models left afterwards is reported as it is.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +33,8 @@ class MergeReport:
     pairs_added: int
     verified_added: int
     rounds: int
+    # fragments joined through the 3D points their matches link (point_join.py)
+    joined_by_points: list[dict] = field(default_factory=list)
 
     def to_json(self) -> dict:
         return dict(self.__dict__)
