@@ -53,6 +53,21 @@ def test_robust_similarity_rejects_one_bad_control_point():
     assert T.scale == pytest.approx(0.8, rel=0.01)
 
 
+def test_robust_similarity_rejects_a_gcp_a_compromise_would_keep():
+    # Six GCPs, five in a 10 m room and one 12 m beyond it on a photo placed 18 cm off:
+    # the fit on all six puts each within the 10 cm threshold (the most inliers, 6 cm at
+    # worst), but the five others agree exactly.
+    src = np.array([[0, 0, 0], [10, 0, 0], [10, 0, 8], [0, 0, 8], [22, 1, 4], [2, 0.5, 6.0]])
+    dst = 1.3 * src @ _rot([0, 1, 0], 30).T + [1, 2, 3]
+    dst[4] += [0.0, 0.0, 0.18]
+    compromise = umeyama(src, dst)
+    assert np.linalg.norm(compromise.apply(src) - dst, axis=1).max() < 0.1
+    T, inliers = robust_similarity(src, dst, threshold=0.1)
+    assert inliers.tolist() == [True, True, True, True, False, True]
+    res = np.linalg.norm(T.apply(src) - dst, axis=1)
+    assert res[inliers].max() < 1e-9 and res[4] == pytest.approx(0.18, abs=1e-9)
+
+
 def test_gcp_csv_is_validated(tmp_path):
     ok = tmp_path / "ok.csv"
     ok.write_text("image,x,y,z\na.jpg,0,1.5,0\nb.jpg,1,1.5,0\nc.jpg,1,1.5,1\n")

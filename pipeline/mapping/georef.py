@@ -123,7 +123,18 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> Similarity:
 def robust_similarity(
     src: np.ndarray, dst: np.ndarray, threshold: float, max_subsets: int = 500, seed: int = 0
 ) -> tuple[Similarity, np.ndarray]:
-    """RANSAC over triplets, refit on the largest consensus; returns (transform, inliers)."""
+    """RANSAC over triplets; each triplet's consensus (residuals below `threshold`) is
+    refitted and scored by its truncated squared residuals over every point (MSAC, Torr and
+    Zisserman 2000), the lowest wins; returns (transform, inliers).
+
+    Counting inliers alone let a GCP on a badly placed photo pull the fit: in varied-19,
+    whose GCP photo 0023 (a blank wall, at a corner of the GCPs, 5.4 m from the next) sat
+    18 cm off, a compromise put all six GCPs within the 10 cm threshold and the cameras
+    4.7 cm off (median); MSAC keeps the five that agree within 2 mm and rejects 0023 (2.9 mm). On ten
+    other maps with exact GCPs both rules reject the same; with 1, 2 and 3 cm of noise added
+    to the GCPs (5 draws a map) they reject differently in 0, 2 and 2 of 55 fits, the worst
+    median camera error 2.1 / 2.1, 6.4 / 7.4 and 9.3 / 6.6 cm (bench/bench_gcp_fit.py,
+    bench/results/gcp_fit.json)."""
     n = len(src)
     if n < 3:
         raise GCPError(f"need at least 3 registered control points, have {n}")
@@ -131,28 +142,28 @@ def robust_similarity(
     if len(subsets) > max_subsets:
         rng = np.random.default_rng(seed)
         subsets = [subsets[i] for i in rng.choice(len(subsets), max_subsets, replace=False)]
-    best_key, best_mask = None, np.ones(n, bool)
+    best = None
     for sub in subsets:
         s = src[list(sub)]
         # nearly collinear triplets fix no rotation about their line
         if np.linalg.matrix_rank(s - s.mean(0), tol=1e-6 * (1 + np.abs(s).max())) < 2:
             continue
         T = umeyama(s, dst[list(sub)])
-        res = np.linalg.norm(T.apply(src) - dst, axis=1)
-        mask = res < threshold
-        key = (int(mask.sum()), -float(np.sum(np.minimum(res, threshold))))
-        if best_key is None or key > best_key:
-            best_key, best_mask = key, mask
-    if best_mask.sum() < 3:
-        best_mask = np.ones(n, bool)  # no consensus: fall back to all points, reported
-    T = umeyama(src[best_mask], dst[best_mask])
-    # re-score with the refitted transform: a point the triplet missed may now fit
-    res = np.linalg.norm(T.apply(src) - dst, axis=1)
-    mask = res < threshold
-    if mask.sum() >= 3 and not np.array_equal(mask, best_mask):
+        mask = np.linalg.norm(T.apply(src) - dst, axis=1) < threshold
+        if mask.sum() < 3:
+            continue
         T = umeyama(src[mask], dst[mask])
-    else:
-        mask = best_mask
+        res = np.linalg.norm(T.apply(src) - dst, axis=1)
+        cost = float(np.minimum(res, threshold) @ np.minimum(res, threshold))
+        if best is None or cost < best[0]:
+            best = (cost, T, res < threshold)
+    if best is None or best[2].sum() < 3:
+        # no consensus: fall back to all points, reported
+        mask = np.ones(n, bool)
+        return umeyama(src, dst), mask
+    _, T, mask = best
+    if mask.sum() >= 3:
+        T = umeyama(src[mask], dst[mask])
     return T, mask
 
 
