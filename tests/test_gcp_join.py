@@ -164,3 +164,20 @@ def test_one_room_split_in_two_overlapping_models_joins_through_their_shared_pho
     c = camera_centres(models[0])
     assert models[0].num_reg_images() == 12
     assert max(np.linalg.norm(c[n] - truth[n]) for n in truth) < 1e-6
+
+
+def test_gcps_that_do_not_agree_with_the_model_leave_it_not_metric():
+    # Four GCPs measured at random places, none where its photo was taken: the GCPs' best
+    # frame is applied, but the map is not called metric, and the warning says why.
+    rooms = _world()
+    a = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
+    rng = np.random.default_rng(5)
+    gcps = [GCP(n, tuple(rng.uniform(-5, 5, 3))) for n in ("a0.jpg", "a1.jpg", "a3.jpg", "a4.jpg")]
+    g = georeference(a, gcps, GeorefOptions())
+    assert g.method == "gcp" and g.metric is False
+    assert any("no 3 control points agree" in w and "not called metric" in w for w in g.warnings)
+    # The same photos with their true centres: metric.
+    truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
+    b = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
+    g = georeference(b, [GCP(x.name, tuple(truth[x.name])) for x in gcps], GeorefOptions())
+    assert g.metric is True and g.gcp_rejected == []

@@ -224,11 +224,14 @@ def georeference(rec, gcps: list[GCP] | None, options: GeorefOptions) -> GeorefR
             if len(usable) == 3:
                 warnings.append("only 3 control points: a bad one cannot be detected")
             worst = float(res[mask].max())
-            if worst > options.gcp_inlier_threshold_m:
+            # The GCPs' frame is still the best guess, but a map whose GCPs do not agree
+            # with it is not called metric: its scale and shape are wrong somewhere.
+            agree = worst <= options.gcp_inlier_threshold_m
+            if not agree:
                 warnings.append(
                     f"no 3 control points agree with the model within "
                     f"{options.gcp_inlier_threshold_m} m (worst {worst:.2f} m): the model or "
-                    "the GCP file is wrong"
+                    "the GCP file is wrong; the map is not called metric"
                 )
             off = [(g.name, float(r)) for g, r, m in zip(usable, res, mask, strict=True) if not m]
             if off:
@@ -241,7 +244,7 @@ def georeference(rec, gcps: list[GCP] | None, options: GeorefOptions) -> GeorefR
                 )
             rec.transform(T.to_pycolmap())
             return GeorefResult(
-                metric=True,
+                metric=agree,
                 method="gcp",
                 transform=T,
                 gcp_used=[g.name for g, m in zip(usable, mask, strict=True) if m],

@@ -163,7 +163,10 @@ def build_navigation(
         and stats_path.is_file()
         and not json.loads(stats_path.read_text()).get("metric", False)
     ):
-        return {"available": False, "reason": "the map is not metric (no GCPs)"}
+        return {
+            "available": False,
+            "reason": "the map is not metric (no GCPs, or none that agree with it)",
+        }
     if not given:
         import pycolmap
 
