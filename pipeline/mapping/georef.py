@@ -130,11 +130,11 @@ def robust_similarity(
     Counting inliers alone let a GCP on a badly placed photo pull the fit: in varied-19,
     whose GCP photo 0023 (a blank wall, at a corner of the GCPs, 5.4 m from the next) sat
     18 cm off, a compromise put all six GCPs within the 10 cm threshold and the cameras
-    4.7 cm off (median); MSAC keeps the five that agree within 2 mm and rejects 0023 (2.9 mm). On ten
-    other maps with exact GCPs both rules reject the same; with 1, 2 and 3 cm of noise added
-    to the GCPs (5 draws a map) they reject differently in 0, 2 and 2 of 55 fits, the worst
-    median camera error 2.1 / 2.1, 6.4 / 7.4 and 9.3 / 6.6 cm (bench/bench_gcp_fit.py,
-    bench/results/gcp_fit.json)."""
+    4.7 cm off (median); MSAC keeps the five that agree within 2 mm and rejects 0023
+    (2.9 mm). On ten other maps with exact GCPs both rules reject the same; with 1, 2 and
+    3 cm of noise added to the GCPs (5 draws a map) they reject differently in 0, 2 and 2
+    of 55 fits, the worst median camera error (most inliers / MSAC) 2.1 / 2.1, 6.4 / 7.4
+    and 9.3 / 6.6 cm (bench/bench_gcp_fit.py, bench/results/gcp_fit.json)."""
     n = len(src)
     if n < 3:
         raise GCPError(f"need at least 3 registered control points, have {n}")
