@@ -7,20 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
+from synthetic_models import frame, look_at
 
 from pipeline.mapping.gcp_join import join_by_gcps
 from pipeline.mapping.georef import GCP, GeorefOptions, Similarity, camera_centres, georeference
 
 ROOMS = {"a": 0.0, "b": 10.0}  # x offset of each room's 6 cameras
-
-
-def _look_at(centre: np.ndarray, target: np.ndarray) -> pycolmap.Rigid3d:
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # rows: camera axes in the world
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
 
 
 def _world():
@@ -34,14 +26,14 @@ def _world():
             a = 2 * np.pi * i / 6
             c = np.array([x0 + 4 + 3.5 * np.cos(a), 1.5, 4 + 3.5 * np.sin(a)])
             cams.append(
-                (f"{room}{i}.jpg", 1 + 6 * k + i, c, _look_at(c, np.array([x0 + 4, 1.2, 4])))
+                (f"{room}{i}.jpg", 1 + 6 * k + i, c, look_at(c, np.array([x0 + 4, 1.2, 4])))
             )
         rooms[room] = (pts, cams)
     return rooms
 
 
-def _model(rooms: dict, which: list[str], frame: Similarity, all_frames: bool, also=(), only=None):
-    """One model holding `which` rooms, moved into its own frame. `all_frames`: every
+def _model(rooms: dict, which: list[str], into: Similarity, all_frames: bool, also=(), only=None):
+    """One model holding `which` rooms, moved into its own frame `into`. `all_frames`: every
     photo's frame is in it, the others unregistered (as a model in memory after mapping).
     `also`: photos of other rooms registered too (models the mapper returns may overlap)."""
     cam = pycolmap.Camera.create_from_model_id(
@@ -69,21 +61,16 @@ def _model(rooms: dict, which: list[str], frame: Similarity, all_frames: bool, a
                 if only is None or name in only:
                     track.add_element(iid, j)
             rec.add_point3D(xyz, track, np.array([128, 128, 128], np.uint8))
-    rec.transform(frame.to_pycolmap())
+    rec.transform(into.to_pycolmap())
     return rec
-
-
-def _frame(scale: float, angle: float, t) -> Similarity:
-    c, s = np.cos(angle), np.sin(angle)
-    return Similarity(scale, np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.array(t, float))
 
 
 @pytest.mark.parametrize("all_frames", [False, True])
 def test_a_model_no_photo_links_is_joined_where_its_gcps_put_it(all_frames):
     rooms = _world()
     truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
-    a = _model(rooms, ["a"], _frame(0.7, 0.4, [1, 2, 3]), all_frames)
-    b = _model(rooms, ["b"], _frame(1.9, -1.1, [-5, 0, 8]), all_frames)
+    a = _model(rooms, ["a"], frame(0.7, 0.4, [1, 2, 3]), all_frames)
+    b = _model(rooms, ["b"], frame(1.9, -1.1, [-5, 0, 8]), all_frames)
     gcps = [
         GCP(n, tuple(truth[n]))
         for n in ("a0.jpg", "a2.jpg", "a4.jpg", "b1.jpg", "b3.jpg", "b5.jpg")
@@ -105,8 +92,8 @@ def test_a_model_no_photo_links_is_joined_where_its_gcps_put_it(all_frames):
 def test_a_model_whose_gcps_disagree_stays_out():
     rooms = _world()
     truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
-    a = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
-    b = _model(rooms, ["b"], _frame(1.0, 0.5, [2, 0, 0]), False)
+    a = _model(rooms, ["a"], frame(1.0, 0.0, [0, 0, 0]), False)
+    b = _model(rooms, ["b"], frame(1.0, 0.5, [2, 0, 0]), False)
     wrong = dict(truth, **{"b3.jpg": truth["b3.jpg"] + [0.0, 0.0, 1.5]})  # one GCP 1.5 m off
     gcps = [
         GCP(n, tuple(wrong[n]))
@@ -122,8 +109,8 @@ def test_a_model_whose_gcps_disagree_stays_out():
 def test_a_photo_in_both_models_keeps_the_main_models_pose():
     rooms = _world()
     truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
-    a = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
-    b = _model(rooms, ["b"], _frame(0.5, 2.0, [3, 1, -2]), False, also=["a5.jpg"])
+    a = _model(rooms, ["a"], frame(1.0, 0.0, [0, 0, 0]), False)
+    b = _model(rooms, ["b"], frame(0.5, 2.0, [3, 1, -2]), False, also=["a5.jpg"])
     gcps = [
         GCP(n, tuple(truth[n]))
         for n in ("a0.jpg", "a2.jpg", "a4.jpg", "b1.jpg", "b3.jpg", "b5.jpg")
@@ -140,18 +127,18 @@ def test_one_room_split_in_two_overlapping_models_joins_through_their_shared_pho
     # Neither half holds 3 GCPs; together they do, and they share three photos.
     rooms = _world()
     truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
-    a = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
+    a = _model(rooms, ["a"], frame(1.0, 0.0, [0, 0, 0]), False)
     b1 = _model(
         rooms,
         ["b"],
-        _frame(0.5, 2.0, [3, 1, -2]),
+        frame(0.5, 2.0, [3, 1, -2]),
         False,
         only={"b0.jpg", "b1.jpg", "b2.jpg", "b3.jpg"},
     )
     b2 = _model(
         rooms,
         ["b"],
-        _frame(1.5, -0.7, [0, 2, 9]),
+        frame(1.5, -0.7, [0, 2, 9]),
         False,
         only={"b1.jpg", "b2.jpg", "b3.jpg", "b4.jpg", "b5.jpg"},
     )
@@ -170,7 +157,7 @@ def test_gcps_that_do_not_agree_with_the_model_leave_it_not_metric():
     # Four GCPs measured at random places, none where its photo was taken: the GCPs' best
     # frame is applied, but the map is not called metric, and the warning says why.
     rooms = _world()
-    a = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
+    a = _model(rooms, ["a"], frame(1.0, 0.0, [0, 0, 0]), False)
     rng = np.random.default_rng(5)
     gcps = [GCP(n, tuple(rng.uniform(-5, 5, 3))) for n in ("a0.jpg", "a1.jpg", "a3.jpg", "a4.jpg")]
     g = georeference(a, gcps, GeorefOptions())
@@ -178,6 +165,6 @@ def test_gcps_that_do_not_agree_with_the_model_leave_it_not_metric():
     assert any("no 3 control points agree" in w and "not called metric" in w for w in g.warnings)
     # The same photos with their true centres: metric.
     truth = {n: c for _, cams in rooms.values() for n, _, c, _ in cams}
-    b = _model(rooms, ["a"], _frame(1.0, 0.0, [0, 0, 0]), False)
+    b = _model(rooms, ["a"], frame(1.0, 0.0, [0, 0, 0]), False)
     g = georeference(b, [GCP(x.name, tuple(truth[x.name])) for x in gcps], GeorefOptions())
     assert g.metric is True and g.gcp_rejected == []

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pycolmap
 import pytest
+from synthetic_models import frame, look_at
 
 from pipeline.mapping.build import _with_fragments
 from pipeline.mapping.georef import Similarity, camera_centres
@@ -19,15 +20,6 @@ N_POINTS = 80
 CAMERA = (500.0, 800, 600)  # focal, width, height
 
 
-def _look_at(centre: np.ndarray, target: np.ndarray) -> pycolmap.Rigid3d:
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross([0.0, -1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
-
-
 def _world():
     rng = np.random.default_rng(7)
     pts = rng.uniform([2, 0.0, 2], [6, 2.5, 6], size=(N_POINTS, 3))
@@ -35,19 +27,14 @@ def _world():
     for i in range(8):
         a = 2 * np.pi * i / 8
         c = np.array([4 + 3.5 * np.cos(a), 1.5, 4 + 3.5 * np.sin(a)])
-        cams.append((f"{i:04d}.jpg", i + 1, c, _look_at(c, np.array([4, 1.2, 4]))))
+        cams.append((f"{i:04d}.jpg", i + 1, c, look_at(c, np.array([4, 1.2, 4]))))
     # keypoint k of photo i is point perm[i][k]
     perms = [rng.permutation(N_POINTS) for _ in cams]
     return pts, cams, perms
 
 
-def _frame(scale: float, angle: float, t) -> Similarity:
-    c, s = np.cos(angle), np.sin(angle)
-    return Similarity(scale, np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.array(t, float))
-
-
-def _model(world, photos: list[int], points: range, frame: Similarity):
-    """The photos `photos` (indices) registered, holding `points`, moved into `frame`."""
+def _model(world, photos: list[int], points: range, into: Similarity):
+    """The photos `photos` (indices) registered, holding `points`, moved into `into`."""
     pts, cams, perms = world
     f, w, h = CAMERA
     rec = pycolmap.Reconstruction()
@@ -66,7 +53,7 @@ def _model(world, photos: list[int], points: range, frame: Similarity):
         for k in photos:
             track.add_element(cams[k][1], int(np.flatnonzero(perms[k] == j)[0]))
         rec.add_point3D(pts[j], track, np.array([128, 128, 128], np.uint8))
-    rec.transform(frame.to_pycolmap())
+    rec.transform(into.to_pycolmap())
     return rec
 
 
@@ -106,7 +93,7 @@ def test_a_fragment_the_matches_link_is_joined_where_it_belongs(tmp_path, main_f
     # the main model's photos have the lower image ids, or the higher (pairs read swapped)
     mine, theirs = ([0, 1, 2, 3, 4], [5, 6, 7]) if main_first else ([3, 4, 5, 6, 7], [0, 1, 2])
     main = _model(world, mine, range(0, 55), Similarity(1.0, np.eye(3), np.zeros(3)))
-    frag = _model(world, theirs, range(15, 80), _frame(2.3, 1.2, [5, -1, 7]))
+    frag = _model(world, theirs, range(15, 80), frame(2.3, 1.2, [5, -1, 7]))
     db = _database(tmp_path / "d.db", world, [(mine[-1], theirs[0]), (mine[0], theirs[-1])], 8)
     src, dst, depth, pairs = correspondences(db, main, frag)
     assert pairs == 2 and len(src) >= 40  # points 15..54, seen from both pairs, and 8 wrong
@@ -124,13 +111,13 @@ def test_a_fragment_with_too_few_shared_points_or_a_false_link_stays_out(tmp_pat
     world = _world()
     main = _model(world, [0, 1, 2, 3, 4], range(0, 30), Similarity(1.0, np.eye(3), np.zeros(3)))
     # 10 points in both models: fewer than a photo needs to register
-    frag = _model(world, [5, 6, 7], range(20, 80), _frame(0.5, -0.4, [1, 2, 3]))
+    frag = _model(world, [5, 6, 7], range(20, 80), frame(0.5, -0.4, [1, 2, 3]))
     db = _database(tmp_path / "a.db", world, [(4, 5), (0, 7)])
     models, joined = join_by_points(db, [main, frag])
     assert joined == [] and len(models) == 2 and models[0].num_reg_images() == 5
     # Plenty of shared points, but the matches link them at random (a false pair).
     main = _model(world, [0, 1, 2, 3, 4], range(0, 80), Similarity(1.0, np.eye(3), np.zeros(3)))
-    frag = _model(world, [5, 6, 7], range(0, 80), _frame(0.5, -0.4, [1, 2, 3]))
+    frag = _model(world, [5, 6, 7], range(0, 80), frame(0.5, -0.4, [1, 2, 3]))
     db = _database(tmp_path / "b.db", world, [(4, 5)], wrong=N_POINTS)
     models, joined = join_by_points(db, [main, frag], PointJoinOptions())
     assert joined == [] and len(models) == 2
