@@ -7,7 +7,7 @@ messages end in `Message` and are what a worker validates before it does anythin
 from __future__ import annotations
 
 import re
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -231,6 +231,8 @@ class LocalizePublic(BaseModel):
     position: Vec3 | None = None
     cam_from_world: CamFromWorld | None = None
     heading_deg: float | None = None
+    # The floor the photo was taken on (0 = the lowest; a one-floor map answers 0).
+    level: int | None = None
     inliers: int | None = None
     map_version: str | None = None
     elapsed_ms: float | None = None
@@ -255,17 +257,25 @@ class RouteEndpoint(BaseModel):
         return self
 
 
+# What a route can be asked to avoid (pipeline.navigation.service.AVOIDABLE, the same).
+Avoidable = Literal["stairs"]
+AVOIDABLE: tuple[str, ...] = get_args(Avoidable)
+
+
 class RouteCreate(BaseModel):
     model_config = ConfigDict(populate_by_name=True, extra="forbid")
 
     from_: RouteEndpoint = Field(alias="from")
     to: RouteEndpoint
     heading_deg: Coord | None = None
+    # Connector kinds the route must not use ("stairs": an accessible route, by lift).
+    avoid: list[Avoidable] = Field(default_factory=list, max_length=4)
 
 
 InstructionAction = Literal[
-    "start", "left", "right", "slight_left", "slight_right", "straight", "around", "arrive"
-]
+    "start", "left", "right", "slight_left", "slight_right", "straight", "around", "arrive",
+    "stairs_up", "stairs_down", "lift",
+]  # fmt: skip
 
 
 class Instruction(BaseModel):
@@ -273,6 +283,7 @@ class Instruction(BaseModel):
     text: str
     distance_m: float
     position: Vec3
+    level: int = 0  # the floor the instruction's position is on
     image_url: str | None = None
 
 

@@ -361,6 +361,23 @@ def test_navigation_bundle_routes_images_and_minimap(nav_bundle, nav_truth, tmp_
     assert load_floorplan_geojson(tmp_path / "f.geojson")[2].area > 10
 
 
+def test_a_one_floor_map_answers_level_0_and_avoids_the_stairs_it_lacks(nav_bundle):
+    """docs/navigation.md, "Floors": every instruction and floor-plan feature carries its
+    level (0 on a map of one storey), and `avoid: ["stairs"]` gives the same route there,
+    since a single floor has no stairs; an unknown kind to avoid is refused."""
+    nav = Navigation.load(nav_bundle, version="0001")
+    plain = nav.route_answer(nav.route("entrance", "reading-area"))
+    avoiding = nav.route_answer(nav.route("entrance", "reading-area", avoid=["stairs"]))
+    assert avoiding == plain
+    assert plain["instructions"] and all(i["level"] == 0 for i in plain["instructions"])
+    assert all(p[1] == 0.0 for p in plain["path"])
+    feats = nav.floorplan_geojson()["features"]
+    assert {f["properties"]["kind"] for f in feats} >= {"boundary", "obstacle", "walkable"}
+    assert all(f["properties"]["level"] == 0 for f in feats)
+    with pytest.raises(RouteError, match="avoid: unknown lifts"):
+        nav.route("entrance", "reading-area", avoid=["lifts"])
+
+
 def test_pois_are_checked():
     assert check_poi({"id": "desk", "position": [1, 0, 2]})["name"] == "desk"
     with pytest.raises(PoiError):

@@ -81,6 +81,7 @@ def test_build_localize_route(api, svc_built_map, svc_build_job, small_scene):
         err = float(np.linalg.norm(np.subtract(loc["position"], q["position"])))
         assert err < 0.5, f"{q['name']} localised {err:.2f} m from the truth"
         assert set(loc["cam_from_world"]) == {"rotation", "translation"}
+        assert loc["level"] == 0  # a map of one storey
         body = {"from": {"position": loc["position"]}, "to": {"poi": "goal"},
                 "heading_deg": loc["heading_deg"]}  # fmt: skip
         r = api.post(f"/v1/maps/{MAP}/route", json=body)
@@ -95,6 +96,12 @@ def test_build_localize_route(api, svc_built_map, svc_build_job, small_scene):
     acts = [i["action"] for i in route["instructions"]]
     # With the user's heading the first step may be a turn; the last one always arrives.
     assert acts[-1] == "arrive" and len(acts) >= 2, route["instructions"]
+    assert all(i["level"] == 0 for i in route["instructions"])
+    # An accessible route: one floor has no stairs, so the same path (docs/navigation.md).
+    accessible = api.post(f"/v1/maps/{MAP}/route", json={**body, "avoid": ["stairs"]})
+    assert accessible.status_code == 200 and accessible.json()["path"] == route["path"]
+    refused = api.post(f"/v1/maps/{MAP}/route", json={**body, "avoid": ["lifts"]})
+    assert refused.status_code == 422, refused.text
     with_image = [i for i in route["instructions"] if i["image_url"]]
     assert with_image, route["instructions"]
     img = api.get(with_image[0]["image_url"])

@@ -1,4 +1,5 @@
-"""`indoornav route ID --from X,Y,Z|POI|PHOTO --to X,Y,Z|POI|PHOTO [--heading DEG]`.
+"""`indoornav route ID --from X,Y,Z|POI|PHOTO --to X,Y,Z|POI|PHOTO [--heading DEG]
+[--avoid stairs]`.
 
 Plans a route on the map's current version (or --version), as `/route` answers it. An end
 given as a photo file is localised first (its position; for --from also its heading).
@@ -21,6 +22,8 @@ def register(sub) -> None:
     p.add_argument("--to", dest="goal", required=True, metavar="X,Y,Z|POI|PHOTO")
     p.add_argument("--heading", type=float, default=None, metavar="DEG",
                    help="the user's heading at the start, atan2(dz, dx) in degrees")  # fmt: skip
+    p.add_argument("--avoid", action="append", default=[], choices=["stairs"],
+                   help="a connector kind the route must not use (an accessible route)")  # fmt: skip
     p.add_argument("--version", default=None, help="map version (default: the current one)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="write instruction images and the minimap here")  # fmt: skip
@@ -146,7 +149,8 @@ def _route(args) -> int:
     if args.heading is not None:
         heading = args.heading
     try:
-        r = nav.route(start, goal, heading_deg=heading, pois=_operator_pois(args.map_id))
+        r = nav.route(start, goal, heading_deg=heading, pois=_operator_pois(args.map_id),
+                      avoid=args.avoid)  # fmt: skip
     except RouteError as exc:
         raise UserError(str(exc)) from None
     answer = nav.route_answer(r)

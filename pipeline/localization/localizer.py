@@ -98,6 +98,9 @@ class _MapState:
         self.cameras: list[dict] = meta["cameras"]
         self.bounds: dict = meta["bounds"]
         self.names: list[str] = meta["names"]
+        # Floor heights of the map's levels, lowest first (an index without them: one
+        # floor at y = 0, as every map of a single storey).
+        self.floors: list[float] = sorted(meta.get("floors", [0.0]))
         self.meta = meta
         workers = config.workers or os.cpu_count() or 1
         self._workers = workers
@@ -220,6 +223,8 @@ class Localizer:
         def answer(found: bool, **kw) -> dict:
             stages["total"] = (time.perf_counter() - t0) * 1e3
             out = {"found": found, **kw, "map_version": st.map_version}
+            if found:
+                out["level"] = level_of(kw["position"][1], st.floors)
             out["elapsed_ms"] = round(stages["total"], 1)
             out["stages_ms"] = {k: round(v, 1) for k, v in stages.items()}
             out["diagnostics"] = diag
@@ -416,6 +421,13 @@ class Localizer:
         if bad:
             return False, {"reason": bad, "inliers": res.inliers}
         return True, _pose_fields(res)
+
+
+def level_of(camera_y: float, floors: list[float]) -> int:
+    """The level a camera at height `camera_y` stands on: the highest floor below it
+    (floors: heights, lowest first; a camera is held above its floor)."""
+    below = [k for k, f in enumerate(floors) if f <= camera_y]
+    return below[-1] if below else 0
 
 
 def _pose_fields(res: PoseResult) -> dict:

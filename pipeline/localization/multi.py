@@ -70,6 +70,7 @@ def combine_at_spot(answers: list[dict], radius_m: float = SPOT_RADIUS_M) -> dic
         "position": [round(float(v), 4) for v in position],
         "heading_deg": answers[best]["heading_deg"],
         "cam_from_world": answers[best]["cam_from_world"],
+        "level": answers[best].get("level", 0),
         "inliers": int(mw.sum()),
         "map_version": answers[best].get("map_version"),
         "photos_used": sorted(found[int(m)] for m in members),

@@ -338,6 +338,8 @@ class Floorplan:
     stats: dict = field(default_factory=dict)
     # The part of the room no camera saw (not walkable); empty without the map's rays.
     unknown: Polygon | MultiPolygon = field(default_factory=Polygon)
+    # The floor this plan is of (0 = the lowest): every feature's `properties.level`.
+    level: int = 0
 
     def to_geojson(self) -> dict:
         feats = [
@@ -375,6 +377,8 @@ class Floorplan:
                     "geometry": mapping(self.unknown),
                 }
             )
+        for f in feats:
+            f["properties"]["level"] = self.level
         return {
             "type": "FeatureCollection",
             "properties": {"schema": GEOJSON_SCHEMA, "params": asdict(self.params), **self.stats},

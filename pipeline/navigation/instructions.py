@@ -41,6 +41,7 @@ class Instruction:
     turn_deg: float
     direction_deg: float  # walking direction after this point, as a heading
     vertex: int = 0  # index of the turning point in the route's path
+    level: int = 0  # the floor `position` is on (0 = the lowest)
 
     def to_json(self) -> dict:
         return {
@@ -49,6 +50,7 @@ class Instruction:
             "distance_m": round(self.distance_m, 2),
             "position": [round(v, 3) for v in self.position],
             "turn_deg": round(self.turn_deg, 1),
+            "level": self.level,
         }
 
 

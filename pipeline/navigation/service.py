@@ -15,7 +15,7 @@ import io
 import json
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,6 +39,10 @@ from pipeline.navigation.pois import load_pois
 from pipeline.navigation.projection import draw_path, to_jpeg
 from pipeline.navigation.route import Route, RouteError, Router
 from pipeline.navigation.views import Views
+
+# What a route can be asked to avoid (docs/navigation.md, "Floors"): the stairs, for an
+# accessible route by lift.
+AVOIDABLE = ("stairs",)
 
 PhotoSource = Callable[[str], bytes]
 
@@ -155,12 +159,22 @@ class Navigation:
         return pos, None
 
     def route(
-        self, start, goal, heading_deg: float | None = None, pois: list[dict] | None = None
+        self,
+        start,
+        goal,
+        heading_deg: float | None = None,
+        pois: list[dict] | None = None,
+        avoid: Sequence[str] = (),
     ) -> NavRoute:
+        """`avoid`: connector kinds the route must not use (AVOIDABLE). A map of one floor
+        has no connector, so every route on it already avoids them."""
         s, _ = self.resolve(start, "from", pois)
         g, name = self.resolve(goal, "to", pois)
         if heading_deg is not None and not math.isfinite(heading_deg):
             raise RouteError("heading_deg must be a finite number of degrees")
+        bad = sorted(set(avoid) - set(AVOIDABLE))
+        if bad:
+            raise RouteError(f"avoid: unknown {', '.join(bad)} (known: {', '.join(AVOIDABLE)})")
         r = self.router.route(s, g)
         ins = make_instructions(r.plan, heading_deg, name, r.partial)
         return NavRoute(r, ins, heading_deg, name)

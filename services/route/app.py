@@ -27,7 +27,7 @@ from fastapi import APIRouter, FastAPI, HTTPException
 from fastapi.responses import Response
 
 from contracts import mapstore
-from contracts.schemas import RouteCreate, RouteEndpoint, RoutePublic
+from contracts.schemas import AVOIDABLE, RouteCreate, RouteEndpoint, RoutePublic
 from contracts.settings import Settings, get_settings
 from contracts.storage import ObjectStore
 from services import maps as mapdata
@@ -49,8 +49,11 @@ class RouteId:
     start: tuple[float, float, float]
     goal: tuple[float, float, float]
     heading_deg: float | None
+    avoid: tuple[str, ...] = ()  # connector kinds, in AVOIDABLE's order
 
-    _FORMAT = 1
+    # Format 2 adds a byte of avoid flags (bit k: AVOIDABLE[k]); format 1 ids (none
+    # avoided) still decode.
+    _FORMAT = 2
     _TAG = 12
     _MAX_CHARS = 200  # a version of up to 60 characters; ids are about 100
 
@@ -61,7 +64,8 @@ class RouteId:
 
     def encode(self, map_id: str, settings: Settings) -> str:
         v = self.version.encode()
-        body = struct.pack("!BB", self._FORMAT, len(v)) + v
+        flags = sum(1 << k for k, kind in enumerate(AVOIDABLE) if kind in self.avoid)
+        body = struct.pack("!BB", self._FORMAT, len(v)) + v + struct.pack("!B", flags)
         body += struct.pack("!6d", *self.start, *self.goal)
         if self.heading_deg is not None:
             body += struct.pack("!d", self.heading_deg)
@@ -89,11 +93,16 @@ class RouteId:
             raise unknown
         fmt, n = body[0], body[1] if len(body) > 1 else 0
         rest = body[2 + n :]
-        if fmt != cls._FORMAT or len(rest) not in (48, 56):
+        flags = 0
+        if fmt == cls._FORMAT and rest:
+            flags, rest = rest[0], rest[1:]
+        if fmt not in (1, cls._FORMAT) or len(rest) not in (48, 56):
             raise unknown
         xs = struct.unpack(f"!{len(rest) // 8}d", rest)
         heading = xs[6] if len(xs) == 7 else None
-        return cls(body[2 : 2 + n].decode(), tuple(xs[0:3]), tuple(xs[3:6]), heading)
+        avoid = tuple(kind for k, kind in enumerate(AVOIDABLE) if flags >> k & 1)
+        version = body[2 : 2 + n].decode()
+        return cls(version, tuple(xs[0:3]), tuple(xs[3:6]), heading, avoid)
 
 
 @dataclass
@@ -149,7 +158,9 @@ def navigation_at(versions: MapVersions, map_id: str, version: str):
 
 def _compute(nav: Any, rid: RouteId):
     try:
-        return nav.route(list(rid.start), list(rid.goal), heading_deg=rid.heading_deg)
+        return nav.route(
+            list(rid.start), list(rid.goal), heading_deg=rid.heading_deg, avoid=rid.avoid
+        )
     except ValueError as exc:  # RouteError: outside the walkable area, unreachable, ...
         raise HTTPException(status_code=400, detail=str(exc)) from None
 
@@ -212,7 +223,8 @@ def route(
     goal = tuple(float(v) for v in _position(body.to, store, versions, map_id))
     version = versions.require_current(map_id)
     nav = navigation_at(versions, map_id, version)
-    rid = RouteId(version, start, goal, body.heading_deg)  # type: ignore[arg-type]
+    avoid = tuple(k for k in AVOIDABLE if k in body.avoid)
+    rid = RouteId(version, start, goal, body.heading_deg, avoid)  # type: ignore[arg-type]
     t0 = time.perf_counter()
     r = _compute(nav, rid)
     answer = nav.route_answer(r)
