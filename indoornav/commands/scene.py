@@ -20,6 +20,14 @@ def register(sub) -> None:
         "rooms joined by a bare corridor (a map made to fragment); large: the full layout "
         "twice in one 50 m hall, about 600 photos (the mapping benchmark's largest)",
     )
+    g.add_argument(
+        "--floors",
+        type=int,
+        default=1,
+        metavar="N",
+        help="N >= 2: a building of N storeys (small floors) joined by stairs and a lift, "
+        "its ground truth per floor (levels); 1: one room",
+    )
     g.add_argument("--out", required=True, help="output directory (an existing render is reused)")
     g.add_argument("--workers", type=int, default=None, help="render processes (default: up to 2)")
     g.add_argument("--json", action="store_true", help="print the scene summary as JSON")
@@ -49,7 +57,18 @@ def _generate(args) -> int:
 
     if args.changed < 0:
         raise UserError("--changed needs a number of changes, 1 or more")
-    meta = generate(args.out, seed=args.seed, size=args.size, workers=args.workers)
+    if args.floors < 1:
+        raise UserError("--floors needs a number of storeys, 1 or more")
+    if args.floors > 1 and args.size != "small":
+        raise UserError("--floors N >= 2 builds small floors: use --size small")
+    if args.floors > 1 and args.changed:
+        raise UserError("--changed is for one-floor scenes")
+    if args.floors > 1:
+        meta = generate(
+            args.out, seed=args.seed, size=args.size, workers=args.workers, floors=args.floors
+        )
+    else:
+        meta = generate(args.out, seed=args.seed, size=args.size, workers=args.workers)
     metas = [(args.out, meta)]
     if args.changed:
         out = Path(args.out) / f"changed-{args.changed}"

@@ -12,12 +12,32 @@ from pipeline.geometry import Pose
 
 
 def draw_floorplan(
-    gt: Path, px_per_m: float = 36.0, highlight: dict[str, tuple] | None = None
+    gt: Path,
+    px_per_m: float = 36.0,
+    highlight: dict[str, tuple] | None = None,
+    level: int | None = None,
 ) -> np.ndarray:
     """Top view, x to the right and z downwards: the room, the obstacles (grey), every
-    camera (dot with a heading tick), and highlighted cameras labelled."""
+    camera (dot with a heading tick), and highlighted cameras labelled. A building's plan
+    (features with properties.level): one plan per level side by side, or that `level`'s
+    alone, with its cameras and its stairs and lift outlined (highlight entries may carry
+    a 4th item, their level)."""
     fp = json.loads((gt / "floorplan.geojson").read_text())
     images = json.loads((gt / "images.json").read_text())
+    levels = sorted({f["properties"].get("level") for f in fp["features"]} - {None})
+    if levels and level is None:
+        plans = [draw_floorplan(gt, px_per_m, highlight, k) for k in levels]
+        gap = np.full((plans[0].shape[0], 12, 3), 255, np.uint8)
+        return np.hstack(
+            [p for k, plan in enumerate(plans) for p in ([gap, plan] if k else [plan])]
+        )
+    connectors = []
+    if level is not None:
+        connectors = [f for f in fp["features"] if f["properties"]["kind"] in ("stairs", "lift")]
+        feats = [f for f in fp["features"] if f["properties"].get("level") == level]
+        fp = {**fp, "features": [f for f in feats if f not in connectors]}
+        images = [im for im in images if im.get("level", 0) == level]
+        highlight = {k: v for k, v in (highlight or {}).items() if len(v) < 4 or v[3] == level}
     boundary = next(f for f in fp["features"] if f["properties"]["kind"] == "boundary")
     xs = [p[0] for p in boundary["geometry"]["coordinates"][0]]
     zs = [p[1] for p in boundary["geometry"]["coordinates"][0]]
@@ -40,6 +60,13 @@ def draw_floorplan(
         if f["properties"]["kind"] == "obstacle":
             poly(f["geometry"]["coordinates"][0], (150, 150, 150), True)
     poly(boundary["geometry"]["coordinates"][0], (0, 0, 0), False)
+    for f in connectors:  # the stairs (orange) and the lift (blue) of a building
+        pr = f["properties"]
+        if level in (pr["level_a"], pr["level_b"]):
+            color = (0, 140, 255) if pr["kind"] == "stairs" else (200, 120, 0)
+            poly(f["geometry"]["coordinates"][0], color, False)
+    if level is not None:
+        cv2.putText(img, f"level {level}", (pad, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
     # A changed state (pipeline/scene/change.py): where things were, in red; where they
     # are now, outlined in green.
     changes = (
@@ -60,7 +87,7 @@ def draw_floorplan(
         )
         cv2.line(img, p0, p1, color, 1, cv2.LINE_AA)
         cv2.circle(img, p0, 2, color, -1)
-    for label, (x, z, heading) in (highlight or {}).items():
+    for label, (x, z, heading, *_) in (highlight or {}).items():
         p0 = to_px(x, z)
         h = np.radians(heading)
         p1 = to_px(x + 0.9 * np.cos(h), z + 0.9 * np.sin(h))
@@ -104,7 +131,8 @@ def write_contact_sheet(
         )
         thumbs.append(th)
         if "variant" not in item:
-            highlight[str(k + 1)] = (item["position"][0], item["position"][2], item["heading_deg"])
+            where = (item["position"][0], item["position"][2], item["heading_deg"])
+            highlight[str(k + 1)] = (*where, item["level"]) if "level" in item else where
     cols = 4
     while len(thumbs) % cols:  # a short last row is filled with white
         thumbs.append(np.full_like(thumbs[0], 255))

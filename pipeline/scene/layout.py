@@ -12,6 +12,7 @@ tuned on.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -44,6 +45,9 @@ class Box:
     # Another look for the same box (0: the usual one): its textures are drawn again, as
     # when a wall's posters are replaced (pipeline/scene/change.py).
     variant: int = 0
+    # The storey the box stands on (`Scene.levels`; 0 in a one-floor scene). Its footprint
+    # blocks walking on that floor only.
+    level: int = 0
 
     @property
     def footprint(self) -> Polygon:
@@ -83,6 +87,19 @@ class Scene:
     # aisle_z[1] and back, with transits along aisle_z[0] between them.
     aisles: tuple[float, ...] = ()
     aisle_z: tuple[float, float] = (0.0, 0.0)
+    # A building of several storeys (`building`): the height of each floor (level 0 the
+    # lowest), the stairs and lifts joining them (dicts: kind "stairs"|"lift", level_a,
+    # level_b, foot_a and foot_b (plan [x, z] where the walk leaves floor a / arrives on
+    # floor b; also as levels [a, b] and feet [foot_a, foot_b]), length_m (foot_a to
+    # foot_b along the walking surface: for stairs the approaches and the pitch line,
+    # for a lift its vertical ride), footprint [x0, z0, x1, z1], plus for stairs risers,
+    # rise_m, going_m, slope_m, bottom/top [x, y, z], axis "+z"), and the holes in a floor
+    # over a stairwell (level, (x0, z0, x1, z1)): not walkable on that level, no box there.
+    levels: tuple[float, ...] = (0.0,)
+    connectors: tuple[dict, ...] = ()
+    openings: tuple[tuple[int, tuple[float, float, float, float]], ...] = ()
+    # Clear height of one storey (floor to ceiling) in a building; 0: `height`.
+    storey_height: float = 0.0
 
     @property
     def room(self) -> Polygon:
@@ -92,8 +109,30 @@ class Scene:
     def obstacles(self) -> list[Box]:
         return [b for b in self.boxes if b.obstacle]
 
-    def walkable(self) -> Polygon:
-        return self.room.difference(unary_union([b.footprint for b in self.obstacles]))
+    @property
+    def floors(self) -> int:
+        return len(self.levels)
+
+    def obstacles_on(self, level: int) -> list[Box]:
+        """The obstacle boxes standing on floor `level` (every obstacle of a one-floor
+        scene is on level 0)."""
+        return [b for b in self.boxes if b.obstacle and b.level == level]
+
+    def blocked_on(self, level: int | None = None) -> list[Polygon]:
+        """Plan polygons not walkable on floor `level`: its obstacles' footprints and the
+        floor's openings over stairwells. None: every obstacle (the one-floor rule)."""
+        if level is None:
+            return [b.footprint for b in self.obstacles]
+        holes = [box(*r) for lv, r in self.openings if lv == level]
+        return [b.footprint for b in self.obstacles_on(level)] + holes
+
+    def walkable(self, level: int | None = None) -> Polygon:
+        """Free floor: the room minus the obstacles (of floor `level`, when given)."""
+        return self.room.difference(unary_union(self.blocked_on(level)))
+
+    def level_of(self, y: float) -> int:
+        """The storey whose floor is at or below height y (the lowest when below it)."""
+        return max(0, int(np.searchsorted(np.asarray(self.levels), y + 1e-6, side="right")) - 1)
 
     def with_moved_object(self) -> Scene:
         label, dx, dz = self.movable
@@ -574,6 +613,214 @@ def varied(seed: int, attempt: int = 0) -> Scene:
     )
 
 
+# A building of storeys (`building`): each a 3.0 m room on a 0.4 m slab.
+STOREY_ROOM_M = 3.0
+SLAB_M = 0.4
+STOREY_M = STOREY_ROOM_M + SLAB_M
+# A straight stair: 17 risers of 0.2 m (one storey), 16 treads of 0.28 m going, 1.1 m wide
+# (not 1.2: the photographer's loop 1.5 m from the wall keeps its 0.3 m from the railing
+# upstairs), against the west wall (even storeys) or the east wall (odd), rising to +z
+# from STAIR_Z0; APPROACH_M: where the walk leaves / arrives on the floor, off the stair.
+STAIR_RISERS, STAIR_RISE_M, STAIR_GOING_M, STAIR_WIDTH_M = 17, 0.2, 0.28, 1.1
+STAIR_Z0 = 1.5
+APPROACH_M = 0.3
+RAILING_M = 0.05
+LIFT = (10.8, 6.8, 12.0, 8.0)  # the lift shaft in the north-east corner (x0, z0, x1, z1)
+LIFT_FOOT = (11.4, 6.3)  # in front of its doors (they face -z)
+
+
+def _on_floor(b: Box, level: int, y0: float, prefix: str = "") -> Box:
+    """Box `b` (built on a floor at y = 0) standing on floor `level` at height y0."""
+    return replace(
+        b,
+        label=prefix + b.label,
+        min=(b.min[0], b.min[1] + y0, b.min[2]),
+        max=(b.max[0], b.max[1] + y0, b.max[2]),
+        level=level,
+    )
+
+
+def _stair_box(level: int) -> tuple[float, float]:
+    """Plan x range of the stair rising from floor `level`."""
+    return (0.0, STAIR_WIDTH_M) if level % 2 == 0 else (12.0 - STAIR_WIDTH_M, 12.0)
+
+
+def _stairs(level: int, y0: float) -> tuple[list[Box], dict]:
+    """The steps rising from floor `level` (at y0) to the next, and their connector."""
+    x0, x1 = _stair_box(level)
+    treads = STAIR_RISERS - 1
+    boxes = []
+    for k in range(1, treads + 1):
+        z0 = STAIR_Z0 + (k - 1) * STAIR_GOING_M
+        boxes.append(
+            Box(
+                f"stair{level}_step_{k:02d}",
+                "stairs",
+                (x0, y0, z0),
+                (x1, y0 + k * STAIR_RISE_M, z0 + STAIR_GOING_M),
+                {"py": "wood"},
+                default="stone",
+                obstacle=True,
+                level=level,
+            )
+        )
+    run = treads * STAIR_GOING_M
+    rise = STAIR_RISERS * STAIR_RISE_M
+    slope = math.hypot(run, rise)
+    xc = (x0 + x1) / 2
+    z_top = STAIR_Z0 + run
+    conn = {
+        "kind": "stairs",
+        "label": f"stair{level}",
+        "level_a": level,
+        "level_b": level + 1,
+        "foot_a": [xc, STAIR_Z0 - APPROACH_M],
+        "foot_b": [xc, round(z_top + APPROACH_M, 6)],
+        # The same as nav/levels.json spells a connector (pipeline/navigation).
+        "levels": [level, level + 1],
+        "feet": [[xc, STAIR_Z0 - APPROACH_M], [xc, round(z_top + APPROACH_M, 6)]],
+        # Foot to the first riser, up the pitch line to the top nosing, on to the top foot.
+        "length_m": round(2 * APPROACH_M + slope, 6),
+        "slope_m": round(slope, 6),
+        "approach_m": APPROACH_M,
+        "bottom": [xc, y0, STAIR_Z0],
+        "top": [xc, round(y0 + rise, 6), round(z_top, 6)],
+        "footprint": [x0, STAIR_Z0, x1, round(z_top, 6)],
+        "risers": STAIR_RISERS,
+        "rise_m": STAIR_RISE_M,
+        "going_m": STAIR_GOING_M,
+        "width_m": STAIR_WIDTH_M,
+        "axis": "+z",
+    }
+    return boxes, conn
+
+
+def _slab(level: int, y0: float, W: float, D: float, hole) -> list[Box]:
+    """The slab over floor `level` (its underside is that floor's ceiling, at y0), cut
+    around `hole` (x0, z0, x1, z1) or whole."""
+    t = 0.2
+    y1 = y0 + SLAB_M
+    faces = {"ny": "ceiling", "py": "floor"}
+    pieces = []
+    if hole is None:
+        pieces.append(("", -t, -t, W + t, D + t))
+    else:
+        hx0, hz0, hx1, hz1 = hole
+        pieces += [
+            ("_s", -t, -t, W + t, hz0),
+            ("_n", -t, hz1, W + t, D + t),
+            ("_w", -t, hz0, hx0, hz1),
+            ("_e", hx1, hz0, W + t, hz1),
+        ]
+    return [
+        Box(f"slab{level}{sfx}", "slab", (a, y0, b), (c, y1, d), faces, "stone", level=level)
+        for sfx, a, b, c, d in pieces
+        if c - a > 1e-9 and d - b > 1e-9
+    ]
+
+
+def _upper_floor(k: int) -> list[Box]:
+    """The furniture of an upper storey (built at y = 0): shelves across the room instead
+    of along it, a table turned the other way, wall cases on other walls."""
+    boxes = [
+        _shelf_row("shelf_1", 3.2, 2.4, 6.2, 2.9, 2.0),
+        _shelf_row("shelf_2", 3.2, 4.6, 6.2, 5.1, 2.0),
+        _wall_case("wallcase_south", 3.0, 0.0, 7.0, 0.4, 2.2, "pz"),
+        _cabinet("cabinet_1", 6.5, 7.55, 8.5, 8.0, 1.2, "nz"),
+        _bench("bench_1", 3.5, 7.0, 5.5, 7.4),
+    ]
+    boxes += _table("table_1", 8.2, 4.2, 0.8, 1.4)
+    boxes += _chair("chair_1a", 7.55, 3.9, "px")
+    boxes += _chair("chair_1b", 8.85, 4.5, "nx")
+    boxes.append(_pillar("pillar_1", 9.3, 5.6, STOREY_ROOM_M))
+    return boxes
+
+
+def building(floors: int = 2, size: str = "small") -> Scene:
+    """A building of `floors` storeys (issue 19): each a 12 m x 8 m x 3 m library room on
+    a 0.4 m slab (floor k at y = 3.4 k). Floor 0 is the `small` library (same boxes and
+    labels, its ceiling the slab above); upper floors have other furniture and labels
+    `f<k>_...` (so other books and posters). A straight stair (STAIR_*) rises from each
+    floor but the top one, against the west wall from even floors and the east wall from
+    odd ones, through an opening in the slab above, railed on the upper floor; a lift
+    shaft stands in the north-east corner of every floor, its doors facing -z. Stairs and
+    lift are obstacles on each floor's plan, the opening too; their runs are
+    `Scene.connectors`."""
+    if size != "small":
+        raise ValueError(f"a building is made of `small` floors, not {size!r}")
+    if floors < 2:
+        raise ValueError("a building has 2 floors or more (one floor: library('small'))")
+    base = library("small")
+    W, D, H = base.width, base.depth, STOREY_ROOM_M
+    levels = tuple(round(k * STOREY_M, 6) for k in range(floors))
+    boxes: list[Box] = []
+    lights: list[tuple[float, float, float]] = []
+    connectors: list[dict] = []
+    openings = []
+    stairs: dict[int, dict] = {}
+    for k, y0 in enumerate(levels):
+        if k + 1 < floors:
+            steps, conn = _stairs(k, y0)
+            stairs[k] = conn
+            boxes += steps
+    for k, y0 in enumerate(levels):
+        pre = f"f{k}_" if k else ""
+        if k == 0:
+            boxes += [b for b in base.boxes if b.kind != "ceiling"]
+        else:
+            boxes += [_on_floor(b, k, y0, pre) for b in _room_shell(W, D, H) if b.kind == "wall"]
+            boxes += [_on_floor(b, k, y0, pre) for b in _upper_floor(k)]
+        lift = Box("lift", "lift", (LIFT[0], 0, LIFT[1]), (LIFT[2], H, LIFT[3]),
+                   {"nz": "lift_door"}, default="metal", obstacle=True)  # fmt: skip
+        boxes.append(_on_floor(lift, k, y0, f"f{k}_"))
+        lights += [(x, y + y0, z) for x, y, z in _lamps(W, D, H, 3.5)]
+        if k + 1 < floors:
+            hole = tuple(stairs[k]["footprint"])
+            boxes += _slab(k, y0 + H, W, D, hole)
+            openings.append((k + 1, hole))
+            # The railing around the opening upstairs: its open side and its south end.
+            hx0, hz0, hx1, hz1 = hole
+            r = RAILING_M
+            if hx0 <= 0.0:
+                rails = [(hx1, hz0 - r, hx1 + r, hz1), (hx0, hz0 - r, hx1 + r, hz0)]
+            else:
+                rails = [(hx0 - r, hz0 - r, hx0, hz1), (hx0 - r, hz0 - r, hx1, hz0)]
+            for i, (a, b, c, d) in enumerate(rails):
+                rail = Box(f"railing_{i}", "railing", (a, 0, b), (c, 1.0, d), default="wood",
+                           obstacle=True)  # fmt: skip
+                boxes.append(_on_floor(rail, k + 1, levels[k + 1], f"f{k + 1}_"))
+            connectors.append(stairs[k])
+            connectors.append(
+                {
+                    "kind": "lift",
+                    "label": f"lift{k}",
+                    "level_a": k,
+                    "level_b": k + 1,
+                    "foot_a": list(LIFT_FOOT),
+                    "foot_b": list(LIFT_FOOT),
+                    "levels": [k, k + 1],
+                    "feet": [list(LIFT_FOOT), list(LIFT_FOOT)],
+                    "length_m": STOREY_M,  # the car's vertical ride
+                    "footprint": list(LIFT),
+                }
+            )
+        else:
+            top = Box("ceiling", "ceiling", (-0.2, H, -0.2), (W + 0.2, H + 0.1, D + 0.2),
+                      {"ny": "ceiling"})  # fmt: skip
+            boxes.append(_on_floor(top, k, y0, f"f{k}_"))
+    return replace(
+        base,
+        name=f"building-small-{floors}f",
+        height=levels[-1] + H,
+        boxes=tuple(boxes),
+        lights=tuple(lights),
+        levels=levels,
+        connectors=tuple(connectors),
+        openings=tuple(openings),
+        storey_height=H,
+    )
+
+
 def annex() -> Scene:
     """A room that is never mapped: the source of the `outside` negative queries."""
     W, D, H = 9.0, 7.0, 2.8
@@ -605,13 +852,19 @@ def face_frame(b: Box, face: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, f
     return corner, u, v, width, hi[1] - lo[1]
 
 
-def free_of_obstacles(scene: Scene, x: float, z: float, clearance: float) -> bool:
+def free_of_obstacles(
+    scene: Scene, x: float, z: float, clearance: float, level: int | None = None
+) -> bool:
+    """Whether plan point (x, z) is `clearance` from the walls and from every obstacle (of
+    floor `level` of a building, with its stairwell openings, when given)."""
     from shapely.geometry import Point
 
     p = Point(x, z)
     if not scene.room.buffer(-clearance).contains(p):
         return False
-    return all(b.footprint.distance(p) >= clearance for b in scene.obstacles)
+    if level is None:
+        return all(b.footprint.distance(p) >= clearance for b in scene.obstacles)
+    return all(f.distance(p) >= clearance for f in scene.blocked_on(level))
 
 
 def angle_wrap(a: float) -> float:
@@ -622,6 +875,7 @@ __all__ = [
     "Box",
     "Scene",
     "library",
+    "building",
     "varied",
     "annex",
     "face_frame",

@@ -78,8 +78,17 @@ def _material(
     if name == "floor":
         return tx.floor(rng, w_m, h_m, PPM * 0.6, scene.floor_rgb)
     if name == "ceiling":
-        lamps = [(x - b.min[0], z - b.min[2]) for x, _, z in scene.lights]
+        lights = scene.lights
+        if scene.floors > 1:  # a building: the lamps of this box's storey only
+            lights = [p for p in lights if scene.level_of(p[1]) == b.level]
+        lamps = [(x - b.min[0], z - b.min[2]) for x, _, z in lights]
         return tx.ceiling(rng, w_m, h_m, PPM * 0.4, lamps)
+    if name == "lift_door":
+        return _lift_door(rng, w_m, h_m, b.level)
+    if name == "stone":
+        return tx.plain(rng, w_m, h_m, PPM, (158, 153, 144), grain=12.0, cell_m=0.03)
+    if name == "plaster":
+        return tx.plain(rng, w_m, h_m, PPM, (214, 211, 204), grain=4.0)
     if name == "wood":
         return tx.wood(rng, w_m, h_m, PPM, vertical_grain=face not in ("py", "ny"))
     if name == "shelf_end":
@@ -101,6 +110,40 @@ def _material(
     if name == "painted":
         return tx.plain(rng, w_m, h_m, PPM, tx._hsv(rng, s=(0.05, 0.3), v=(0.5, 0.8)), grain=5.0)
     return tx.plain(rng, w_m, h_m, PPM, (128, 128, 128))
+
+
+def _lift_door(rng, w_m: float, h_m: float, level: int) -> np.ndarray:
+    """A lift's front: brushed steel doors (two leaves, 0.9 m x 2.1 m) in a dark frame, the
+    floor's number above them and a call-button panel beside them."""
+    img = tx.plain(rng, w_m, h_m, PPM, (120, 122, 126), grain=6.0)
+    ppm = PPM
+    h, w = img.shape[:2]
+    dw, dh = int(0.9 * ppm), int(2.1 * ppm)
+    x0 = (w - dw) // 2
+    y0 = h - dh
+    frame = int(0.08 * ppm)
+    cv2.rectangle(img, (x0 - frame, y0 - frame), (x0 + dw + frame, h - 1), (45, 45, 50), -1)
+    leaf = tx.plain(rng, 0.9, 2.1, ppm, (178, 180, 184), grain=10.0, cell_m=0.01)
+    leaf = cv2.resize(leaf, (dw, dh))
+    img[y0:h, x0 : x0 + dw] = leaf
+    cv2.line(img, (x0 + dw // 2, y0), (x0 + dw // 2, h - 1), (60, 60, 64), max(2, int(0.01 * ppm)))
+    # The floor number over the doors.
+    sx0, sy0 = x0 + dw // 2 - int(0.2 * ppm), y0 - frame - int(0.35 * ppm)
+    if sy0 > 0:
+        cv2.rectangle(
+            img, (sx0, sy0), (sx0 + int(0.4 * ppm), sy0 + int(0.28 * ppm)), (20, 20, 24), -1
+        )
+        cv2.putText(img, str(level), (sx0 + int(0.12 * ppm), sy0 + int(0.24 * ppm)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.011 * ppm, (255, 170, 40), max(2, int(0.012 * ppm)),
+                    cv2.LINE_AA)  # fmt: skip
+    # The call buttons beside the doors.
+    bx, by = x0 + dw + frame + int(0.08 * ppm), h - int(1.2 * ppm)
+    if bx + int(0.12 * ppm) < w:
+        cv2.rectangle(img, (bx, by), (bx + int(0.12 * ppm), by + int(0.25 * ppm)), (70, 70, 74), -1)
+        for j in range(2):
+            c = (bx + int(0.06 * ppm), by + int((0.07 + 0.11 * j) * ppm))
+            cv2.circle(img, c, int(0.03 * ppm), (230, 230, 210), -1)
+    return img
 
 
 def _sample(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
@@ -167,6 +210,8 @@ class Renderer:
     def _visible_face(b: Box, face: str, scene: Scene) -> bool:
         # A face flush with the floor, ceiling or a wall is never seen: skip its texture.
         lo, hi = b.min, b.max
+        if face == "ny" and lo[1] in scene.levels[1:]:
+            return False  # standing on an upper floor
         return not (
             (face == "ny" and lo[1] <= 0.0)
             or (face == "py" and hi[1] >= scene.height)
@@ -205,16 +250,26 @@ class Renderer:
                 a, b = np.meshgrid((np.arange(gw) + 0.5) / LPM, (np.arange(gh) + 0.5) / LPM)
                 p = origin + a[..., None] * u + b[..., None] * v
                 shade = np.full(a.shape, light.ambient)
+                # A building: a lamp lights its own storey only (no shadows are cast, so
+                # the slabs would not stop it).
+                levels = None if self.scene.floors == 1 else self._point_levels(p)
                 for i, lamp in enumerate(self.lamps):
                     if i in light.lamps_off:
                         continue
                     L = lamp - p
                     dist = np.linalg.norm(L, axis=-1)
                     lam = np.maximum(0.0, (L @ n) / np.maximum(dist, 1e-6))
+                    if levels is not None:
+                        lam = lam * (levels == self.scene.level_of(lamp[1]))
                     shade += light.lamp * lam / (1.0 + (dist / 3.0) ** 2)
                 maps.append((shade * light.gain).astype(np.float32))
             self._light_cache[light] = maps
         return self._light_cache[light]
+
+    def _point_levels(self, p: np.ndarray) -> np.ndarray:
+        """The storey of each point (its y): a face at a floor's height is that floor's."""
+        lv = np.asarray(self.scene.levels)
+        return np.clip(np.searchsorted(lv, p[..., 1] + 1e-6, side="right") - 1, 0, None)
 
     def render(self, cam: Camera, pose: Pose, light: Lighting = Lighting()) -> np.ndarray:
         """An RGB uint8 image of the view."""

@@ -30,6 +30,10 @@ CLEARANCE = 0.3
 class Shot:
     pose: Pose
     segment: str
+    # A building's storey (the one whose floor is at or below the photographer's feet) and
+    # the height of what they stand on (a floor or a stair's tread).
+    level: int = 0
+    ground: float = 0.0
 
 
 class Walker:
@@ -38,19 +42,65 @@ class Walker:
         self.shots: list[Shot] = []
         self.phase = rng.uniform(0, 2 * math.pi)
         self.heading: float | None = None
+        # The floor walked on (a building's storey; None: a one-floor scene's rule, every
+        # obstacle) and the height the photographer stands at.
+        self.level: int | None = None
+        self.ground = 0.0
 
     def _height(self) -> float:
         self.phase += self.rng.uniform(0.2, 0.5)
         return 1.55 + 0.12 * math.sin(self.phase)
 
+    def on_floor(self, level: int) -> None:
+        self.level, self.ground = level, self.scene.levels[level]
+
     def shoot(self, x: float, z: float, heading: float, segment: str) -> None:
-        if not free_of_obstacles(self.scene, x, z, CLEARANCE):
+        if not free_of_obstacles(self.scene, x, z, CLEARANCE, self.level):
             raise ValueError(f"camera at ({x:.2f}, {z:.2f}) is not in free space")
         pitch = self.rng.uniform(-7, 1)
         roll = self.rng.uniform(-1.5, 1.5)
-        pose = look_pose((x, self._height(), z), heading, pitch, roll)
-        self.shots.append(Shot(pose, segment))
+        if self.level is None:
+            pose = look_pose((x, self._height(), z), heading, pitch, roll)
+            self.shots.append(Shot(pose, segment))
+        else:
+            pose = look_pose((x, self.ground + self._height(), z), heading, pitch, roll)
+            self.shots.append(Shot(pose, segment, self.level, self.ground))
         self.heading = heading
+
+    def climb(self, conn: dict, segment: str = "stairs_up", every: int = 1) -> None:
+        """Walk up stair connector `conn` (layout._stairs) from its foot on floor level_a
+        to its top on level_b: a photo from the foot, then one on every `every`-th tread,
+        looking up along the flight and, in turn, across at the stairwell's walls, the
+        camera 1.55 m above the tread; a last photo at the top foot."""
+        x0, z0, x1, z1 = conn["footprint"]
+        xc = (x0 + x1) / 2
+        la, lb = conn["level_a"], conn["level_b"]
+        ya = self.scene.levels[la]
+        wall = 180.0 if x0 <= 0.0 else 0.0  # the stairwell's side wall (west or east)
+        # Headings along the flight (+z is 90 deg), swaying to the wall and to the open side.
+        sway = (0.0, 25.0, 0.0, -25.0)
+        toward_wall = 1.0 if wall == 180.0 else -1.0
+        fa, fb = conn["foot_a"], conn["foot_b"]
+        self.on_floor(la)
+        self.shoot(fa[0], fa[1] - 0.05, 90.0, segment)  # a little back: the 0.3 m clearance
+        treads = conn["risers"] - 1
+        for k in range(1, treads + 1):
+            if k % every:
+                continue
+            z = z0 + (k - 0.5) * conn["going_m"]
+            x = xc + self.rng.uniform(-0.1, 0.1)
+            if not (x0 + CLEARANCE <= x <= x1 - CLEARANCE and z0 < z < z1):
+                raise ValueError(f"camera at ({x:.2f}, {z:.2f}) is off the stair")
+            self.ground = round(ya + k * conn["rise_m"], 6)
+            heading = 90.0 + toward_wall * sway[k % len(sway)] * self.rng.uniform(0.8, 1.2)
+            # Looking up the flight (the treads ahead rise with it), less when turned aside.
+            pitch = self.rng.uniform(-2.0, 4.0) if k % 2 else self.rng.uniform(6.0, 14.0)
+            pose = look_pose((x, self.ground + self._height(), z), heading, pitch,
+                             self.rng.uniform(-1.5, 1.5))  # fmt: skip
+            self.shots.append(Shot(pose, segment, la, self.ground))
+            self.heading = heading
+        self.on_floor(lb)
+        self.shoot(fb[0], fb[1] + 0.05, 90.0, segment)
 
     def turn_to(
         self,
@@ -151,16 +201,49 @@ def mapping_walk(scene: Scene, size: str, rng: np.random.Generator) -> list[Shot
     return w.shots
 
 
+def building_walk(scene: Scene, rng: np.random.Generator, every: int = 1) -> list[Shot]:
+    """The study's protocol on each storey of a building (layout.building): the small
+    loop (clockwise, looking in, 1.5 m from the walls) at the floor's height, and between
+    storeys the stair walked up (Walker.climb). Segments: "floor<k>_loop", "stairs_up".
+    Each loop starts and ends at the corner next to where the photographer arrived
+    (floor 0: by the first stair's foot); from there to the next stair's foot is walked
+    without photos."""
+    w = Walker(scene, rng)
+    W, D = scene.width, scene.depth
+    m = 1.5
+    corners = [(m, m), (m, D - m), (W - m, D - m), (W - m, m)]  # clockwise
+    stairs = {c["level_a"]: c for c in scene.connectors if c["kind"] == "stairs"}
+
+    def nearest(p) -> int:
+        return int(np.argmin([math.dist(p, c) for c in corners]))
+
+    here = stairs[0]["foot_a"] if 0 in stairs else corners[0]
+    for k in range(scene.floors):
+        w.on_floor(k)
+        i = nearest(here)
+        w.walk(corners[i:] + corners[:i], -50.0, f"floor{k}_loop", closed=True)
+        if k in stairs:
+            w.climb(stairs[k], "stairs_up", every)
+            here = stairs[k]["foot_b"]
+    return w.shots
+
+
 def perturbed(
-    scene: Scene, base: Pose, rng, max_shift: float, yaw: tuple[float, float], pitch=(-6.0, 3.0)
+    scene: Scene,
+    base: Pose,
+    rng,
+    max_shift: float,
+    yaw: tuple[float, float],
+    pitch=(-6.0, 3.0),
+    level: int | None = None,
 ) -> Pose | None:
     """A view near `base`: shifted up to max_shift in plan, turned by a yaw in `yaw` (deg,
-    either sign), or None when that spot is not free."""
+    either sign), or None when that spot is not free (on floor `level` of a building)."""
     for _ in range(50):
         ang = rng.uniform(0, 2 * math.pi)
         r = rng.uniform(0.3 * max_shift, max_shift)
         c = base.center + np.array([r * math.cos(ang), rng.uniform(-0.05, 0.05), r * math.sin(ang)])
-        if not free_of_obstacles(scene, c[0], c[2], CLEARANCE):
+        if not free_of_obstacles(scene, c[0], c[2], CLEARANCE, level):
             continue
         dyaw = rng.uniform(*yaw) * rng.choice([-1, 1])
         return look_pose(
