@@ -101,3 +101,10 @@ def look_pose(center, heading: float, pitch: float = 0.0, roll: float = 0.0) -> 
 def rotation_error_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
     cos = (np.trace(R_a @ R_b.T) - 1.0) / 2.0
     return math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+
+
+def level_of(y: float, floors: list[float]) -> int:
+    """The level a position at height `y` is on: the highest floor at or below it (floors:
+    heights, lowest first; a camera is held above its floor, a route point lies on it)."""
+    below = [k for k, f in enumerate(floors) if f <= y]
+    return below[-1] if below else 0

@@ -14,7 +14,7 @@ from pydantic import ValidationError
 
 from contracts.schemas import AVOIDABLE, RouteCreate
 from contracts.settings import Settings
-from pipeline.localization.localizer import level_of
+from pipeline.geometry import level_of
 from pipeline.navigation.service import AVOIDABLE as NAV_AVOIDABLE
 from services.route.app import RouteId
 

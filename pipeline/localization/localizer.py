@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.geometry import level_of
 from pipeline.localization.guided import GuidedOptions, decoys
 from pipeline.localization.index import index_folder
 from pipeline.localization.matching import Matches, MatchOptions, merge, merge_top_two
@@ -47,6 +48,7 @@ from pipeline.localization.pose import (
     sanity_reason,
 )
 from pipeline.localization.query import DEFAULT_MAX_FEATURES, DEFAULT_MAX_SIDE, BadImage
+from pipeline.navigation.levels import detect_levels
 
 MIN_QUERY_FEATURES = 50
 
@@ -95,12 +97,18 @@ class _MapState:
         meta = json.loads((folder / "index.json").read_text())
         with np.load(folder / "index.npz") as z:
             self.points = np.array(z["points"])
+            centres = np.array(z["centers"])
         self.cameras: list[dict] = meta["cameras"]
         self.bounds: dict = meta["bounds"]
         self.names: list[str] = meta["names"]
-        # Floor heights of the map's levels, lowest first (an index without them: one
-        # floor at y = 0, as every map of a single storey).
-        self.floors: list[float] = sorted(meta.get("floors", [0.0]))
+        # The floor heights of the map's levels, lowest first, found from its cameras as
+        # the navigation finds them (pipeline/navigation/levels.py): a map of one storey
+        # has one, and answers level 0.
+        order = np.argsort(np.array(self.names), kind="stable")
+        levels = detect_levels(centres, order)
+        self.floors: list[float] = (
+            [0.0] if len(levels) < 2 else [lv.floor_y for lv in levels.anchored()]
+        )
         self.meta = meta
         workers = config.workers or os.cpu_count() or 1
         self._workers = workers
@@ -421,13 +429,6 @@ class Localizer:
         if bad:
             return False, {"reason": bad, "inliers": res.inliers}
         return True, _pose_fields(res)
-
-
-def level_of(camera_y: float, floors: list[float]) -> int:
-    """The level a camera at height `camera_y` stands on: the highest floor below it
-    (floors: heights, lowest first; a camera is held above its floor)."""
-    below = [k for k, f in enumerate(floors) if f <= camera_y]
-    return below[-1] if below else 0
 
 
 def _pose_fields(res: PoseResult) -> dict:

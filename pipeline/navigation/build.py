@@ -15,23 +15,31 @@ The step is idempotent: with `force=False` an existing, readable navmesh is kept
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import shapely
+from shapely.geometry import Polygon
 
 from pipeline.navigation.floorplan import (
+    GEOJSON_SCHEMA,
     FloorplanError,
     FloorplanParams,
+    Obstacle,
     Rays,
     build_floorplan,
     obstacles_obj,
     write_geojson,
 )
+from pipeline.navigation.levels import LevelParams, Levels, detect_levels, find_connectors
 from pipeline.navigation.meshfile import (
     FLOORPLAN,
+    LEVELS,
+    LEVELS_SCHEMA,
     NAV_DIR,
     NAV_REPORT,
     NAVMESH,
@@ -39,6 +47,7 @@ from pipeline.navigation.meshfile import (
     POIS,
     VIEWS,
     NavMeshFormatError,
+    level_navmesh,
     load_navmesh,
     save_navmesh,
 )
@@ -60,6 +69,8 @@ class Observations:
     cameras: np.ndarray
     obs_point: np.ndarray
     obs_cam: np.ndarray
+    # The photo of each camera, when known (capture order is name order).
+    names: list[str] | None = None
 
     def subset(self, mask: np.ndarray) -> Observations:
         """The points in `mask` and their observations (cameras unchanged)."""
@@ -68,13 +79,52 @@ class Observations:
         keep = mask[self.obs_point]
         return Observations(self.points[mask], self.error_px[mask], self.track[mask],
                             self.angle_deg[mask], self.cameras, remap[self.obs_point[keep]],
-                            self.obs_cam[keep])  # fmt: skip
+                            self.obs_cam[keep], self.names)  # fmt: skip
+
+    def of_cameras(self, cams: np.ndarray) -> Observations:
+        """Only the observations of the cameras in `cams` (a mask), those cameras alone;
+        points keep their track statistics (how precise they are does not change)."""
+        remap = np.full(len(self.cameras), -1, np.int64)
+        remap[cams] = np.arange(int(cams.sum()))
+        keep = cams[self.obs_cam]
+        names = (
+            None if self.names is None else [n for n, c in zip(self.names, cams, strict=True) if c]
+        )
+        return Observations(self.points, self.error_px, self.track, self.angle_deg,
+                            self.cameras[cams], self.obs_point[keep], remap[self.obs_cam[keep]],
+                            names)  # fmt: skip
+
+    def lifted(self, dy: float) -> Observations:
+        """Everything moved up by `dy` metres (down for a negative one)."""
+        shift = np.array([0.0, dy, 0.0])
+        return dataclasses.replace(self, points=self.points + shift, cameras=self.cameras + shift)
+
+
+# A level's points reach this far below its floor (m): its floor's own points, which
+# scatter a few centimetres, and none of the floor below (a storey is 2.4 m or more).
+LEVEL_MARGIN_M = 0.5
+# A point at least this far below a level's floor that a camera of that level saw was seen
+# through a hole in the floor (a stairwell's opening): the sight line crossed the floor's
+# height where there is no floor (m).
+OPENING_BELOW_M = 0.3
+OPENING_CELL_M = 0.1  # sight lines are counted in cells this size (m)
+OPENING_MIN_LINES = 2  # a cell is open where this many sight lines crossed it
+OPENING_CLOSE_M = 0.3  # cells closer than this are one opening (m)
+OPENING_MIN_POINTS = 10  # an opening is this many sight lines or more (a few are noise)
+# Half the width of a flight of stairs (m; stairs are 0.9-1.2 m wide): about the walk up
+# them, the lower floor has the stairs and the upper one the stairwell, neither floor to
+# walk on.
+STAIR_HALF_WIDTH_M = 0.5
 
 
 @dataclass(frozen=True)
 class NavigationParams:
     floorplan: FloorplanParams = field(default_factory=FloorplanParams)
     navmesh: NavMeshParams = field(default_factory=NavMeshParams)
+    # Floors found from the camera heights (levels.py); a map of one floor is built as
+    # before.
+    find_levels: bool = True
+    levels: LevelParams = field(default_factory=LevelParams)
     # Points seen by fewer photos, or farther from their features, or from rays closer
     # together, are too often wrong to shape obstacles. On full-1's reconstruction 1.7% of
     # the points seen 3+ times within 4 px lie more than 5 cm off every true surface; of
@@ -123,6 +173,7 @@ def observations_from_reconstruction(rec, min_track_length: int = 2) -> Observat
         centers,
         np.array(op, np.int64),
         np.array(oc, np.int64),
+        [rec.images[i].name for i in ids],
     )
 
 
@@ -185,6 +236,13 @@ def build_navigation(
     if camera_centers is None:
         raise FloorplanError("camera positions are needed with a given cloud")
 
+    if p.find_levels:
+        # A given cloud without rays: its points alone, the cameras in the order given.
+        obs = observations or _points_only(points, camera_centers)
+        levels = detect_levels(obs.cameras, _capture_order(obs), p.levels)
+        if len(levels) > 1:
+            return _build_levels(root, obs, levels.anchored(), views, pois, p,
+                                 rays=observations is not None, timings=timings, t0=t0)  # fmt: skip
     t = time.perf_counter()
     if observations is not None:
         fp = build_floorplan(points, camera_centers, p.floorplan,
@@ -212,6 +270,153 @@ def build_navigation(
         "params": asdict(p),
         "floorplan": fp.stats,
         "navmesh": mesh.meta,
+        "views": 0 if views is None else len(views.names),
+        "pois": len(pois or []),
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+    }
+    (root / NAV_REPORT).write_text(json.dumps(report, indent=2))
+    _add_to_manifest(root)
+    return report
+
+
+def _capture_order(obs: Observations) -> np.ndarray | None:
+    """Camera indices in capture order (photo-name order), when the names are known."""
+    return None if obs.names is None else np.argsort(np.array(obs.names), kind="stable")
+
+
+def level_observations(obs: Observations, levels: Levels, k: int) -> Observations:
+    """What level k's plan is built from, with its floor at y = 0: the points from half a
+    metre below its floor to half a metre below the next floor up (the slab and the
+    ceiling of the floor below are below it, the next floor's furniture above), seen by
+    the cameras of that level only (those on the stairs and on other floors see it
+    through openings and at grazing angles)."""
+    lv = levels[k]
+    above = [o.floor_y for o in levels if o.floor_y > lv.floor_y]
+    top = min(above) - LEVEL_MARGIN_M if above else np.inf
+    y = obs.points[:, 1]
+    band = (y >= lv.floor_y - LEVEL_MARGIN_M) & (y < top)
+    return obs.subset(band).of_cameras(levels.labels == lv.index).lifted(-lv.floor_y)
+
+
+def floor_openings(obs: Observations, levels: Levels, k: int, p: NavigationParams):
+    """Where level k's floor has a hole (a stairwell): the sight lines from its cameras to
+    precise points more than OPENING_BELOW_M below its floor cross the floor's height
+    there. Counted in OPENING_CELL_M cells, joined within OPENING_CLOSE_M; an empty Polygon
+    for the lowest level or where nothing was seen through the floor."""
+    lv = levels[k]
+    if all(o.floor_y >= lv.floor_y for o in levels):
+        return Polygon()
+    mine = (levels.labels == lv.index)[obs.obs_cam]
+    pt, cam = obs.obs_point[mine], obs.obs_cam[mine]
+    P, C = obs.points[pt], obs.cameras[cam]
+    down = (P[:, 1] < lv.floor_y - OPENING_BELOW_M) & p.precise_mask(obs)[pt]
+    P, C = P[down], C[down]
+    if len(P) < OPENING_MIN_POINTS:
+        return Polygon()
+    t = (C[:, 1] - lv.floor_y) / (C[:, 1] - P[:, 1])
+    X = C[:, [0, 2]] + t[:, None] * (P[:, [0, 2]] - C[:, [0, 2]])
+    cells, counts = np.unique(np.floor(X / OPENING_CELL_M).astype(np.int64), axis=0,
+                              return_counts=True)  # fmt: skip
+    cells = cells[counts >= OPENING_MIN_LINES]
+    if len(cells) == 0:
+        return Polygon()
+    boxes = shapely.box(*(cells * OPENING_CELL_M).T, *((cells + 1) * OPENING_CELL_M).T)
+    half = OPENING_CLOSE_M / 2
+    joined = (
+        shapely.union_all(boxes).buffer(half, join_style="mitre").buffer(-half, join_style="mitre")
+    )
+    keep = [g for g in getattr(joined, "geoms", [joined])
+            if shapely.contains_xy(g, X[:, 0], X[:, 1]).sum() >= OPENING_MIN_POINTS]  # fmt: skip
+    return shapely.union_all(keep) if keep else Polygon()
+
+
+def stairwells(connectors, level: int):
+    """Where the stairs run on `level` (a band STAIR_HALF_WIDTH_M about each stair walk's
+    plan track, cut square at its feet, so each foot stays on walkable floor): on the
+    lower floor the flight itself, on the upper one the opening it climbs through."""
+    parts = [
+        shapely.LineString(c.track).buffer(STAIR_HALF_WIDTH_M, cap_style="flat")
+        for c in connectors
+        if c.kind == "stairs" and level in (c.level_a, c.level_b) and len(c.track) >= 2
+    ]
+    return shapely.union_all(parts) if parts else Polygon()
+
+
+def _points_only(points: np.ndarray, cameras: np.ndarray) -> Observations:
+    """A cloud given as points and camera centres, as observations without rays."""
+    pts = np.asarray(points, float).reshape(-1, 3)
+    n, none = len(pts), np.zeros(0, np.int64)
+    return Observations(pts, np.zeros(n), np.full(n, 3), np.full(n, 90.0),
+                        np.asarray(cameras, float).reshape(-1, 3), none, none)  # fmt: skip
+
+
+def _build_levels(
+    root: Path,
+    obs: Observations,
+    levels: Levels,
+    views: Views | None,
+    pois: list[dict] | None,
+    p: NavigationParams,
+    *,
+    rays: bool,
+    timings: dict[str, float],
+    t0: float,
+) -> dict:
+    """A map of several floors: a floor plan and a navigation mesh per level (level 0's
+    mesh where a one-floor map has its own), the stairs found from the photos' track
+    between levels, all listed in nav/levels.json; the floor plan's features of every
+    level in one GeoJSON (`properties.level`)."""
+    t = time.perf_counter()
+    connectors = find_connectors(obs.cameras, levels.labels, levels, _capture_order(obs))
+    features, stats, entries, solids = [], [], [], []
+    for k, lv in enumerate(levels):
+        sub = level_observations(obs, levels, k)
+        if rays:
+            fp = build_floorplan(sub.points, sub.cameras, p.floorplan, rays=Rays.of(sub),
+                                 precise=p.precise_mask(sub))  # fmt: skip
+        else:
+            fp = build_floorplan(sub.points, sub.cameras, p.floorplan)
+        fp.level = lv.index
+        # No floor to walk on: a hole seen through, and where the stairs run.
+        hole = stairwells(connectors, lv.index)
+        if rays:
+            hole = hole.union(floor_openings(obs, levels, k, p))
+        hole = hole.intersection(fp.boundary)
+        if hole.area > 0:
+            fp.obstacles.append(Obstacle(hole, 0.0, 0))
+            fp.walkable = fp.walkable.difference(hole)
+            fp.stats["stairwell_m2"] = round(float(hole.area), 3)
+        # The plan found the floor layer where the floor has points to show it.
+        lv = dataclasses.replace(lv, floor_y=lv.floor_y + fp.stats["floor_y_m"])
+        plan = fp.to_geojson()
+        features += plan["features"]
+        stats.append({"level": lv.index, **fp.stats})
+        solids += [(o.polygon, o.height_m, lv.floor_y) for o in fp.obstacles]
+        mesh = build_navmesh(fp.walkable, p.navmesh, meta={"source_points": len(sub.points)})
+        save_navmesh(mesh, root / level_navmesh(lv.index))
+        entries.append({**lv.to_json(), "navmesh": level_navmesh(lv.index),
+                        "triangles": len(mesh.triangles)})  # fmt: skip
+    timings["floorplan"] = time.perf_counter() - t
+    plan = {"type": "FeatureCollection", "features": features,
+            "properties": {"schema": GEOJSON_SCHEMA, "params": asdict(p.floorplan),
+                           "levels": stats}}  # fmt: skip
+    (root / FLOORPLAN).parent.mkdir(parents=True, exist_ok=True)
+    (root / FLOORPLAN).write_text(json.dumps(plan))
+    (root / OBSTACLES_OBJ).write_text(obstacles_obj(solids))
+    doc = {"schema": LEVELS_SCHEMA, "levels": entries,
+           "connectors": [c.to_json() for c in connectors]}  # fmt: skip
+    (root / LEVELS).write_text(json.dumps(doc, indent=2))
+    if views is not None:
+        views.save(root / VIEWS)
+    save_pois(pois or [], root / POIS)
+    timings["total"] = time.perf_counter() - t0
+    report = {
+        "schema": "indoornav-nav-report/1",
+        "available": True,
+        "params": asdict(p),
+        "levels": entries,
+        "connectors": doc["connectors"],
+        "floorplan": {"levels": stats},
         "views": 0 if views is None else len(views.names),
         "pois": len(pois or []),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},

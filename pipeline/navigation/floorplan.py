@@ -1250,8 +1250,9 @@ def write_geojson(fp: Floorplan, path: str | Path) -> Path:
     return path
 
 
-def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
-    """Obstacle outlines extruded from y = 0 to their height, as Wavefront OBJ text.
+def obstacles_obj(obstacles: list[tuple[Polygon, float] | tuple[Polygon, float, float]]) -> str:
+    """Obstacle outlines extruded from their floor (a third item, metres; y = 0 without
+    it) to their height above it, as Wavefront OBJ text.
 
     Side walls are quads; caps are the constrained Delaunay triangulation of the outline
     (GEOS, `triangulate.cap_triangles`), so concave outlines close. An outline GEOS cannot
@@ -1260,7 +1261,8 @@ def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
 
     lines = ["# indoornav obstacles: world frame, metres, +Y up"]
     base = 1
-    for k, (poly, h) in enumerate(obstacles):
+    for k, (poly, h, *floor) in enumerate(obstacles):
+        y0 = floor[0] if floor else 0.0
         poly = shapely.orient_polygons(poly)
         ring = np.asarray(poly.exterior.coords)[:-1]
         n = len(ring)
@@ -1268,9 +1270,9 @@ def obstacles_obj(obstacles: list[tuple[Polygon, float]]) -> str:
             continue
         lines.append(f"o obstacle_{k}")
         for x, z in ring:
-            lines.append(f"v {x:.4f} 0 {z:.4f}")
+            lines.append(f"v {x:.4f} {y0:.4g} {z:.4f}")
         for x, z in ring:
-            lines.append(f"v {x:.4f} {h:.4f} {z:.4f}")
+            lines.append(f"v {x:.4f} {y0 + h:.4f} {z:.4f}")
         for i in range(n):
             j = (i + 1) % n
             a, b, c, d = base + i, base + j, base + n + j, base + n + i

@@ -124,6 +124,27 @@ class Levels:
         """The same levels with every floor height refined from map points (N, 3)."""
         return Levels([refine_floor(lv, points, params) for lv in self.levels], self.labels)
 
+    def anchored(self, floor0_y: float = 0.0) -> Levels:
+        """The levels with the lowest floor at `floor0_y` (geo-referencing puts it at
+        y = 0) and every other floor as far above it as its cameras are above the lowest
+        level's: people hold the camera at the same height on every floor, so the
+        difference of two levels' median camera heights is the storey, whatever that
+        height is. Used where floors have too few points to be found from them (a plain
+        floor has next to none; refine_floor then takes the next dense layer, a bottom
+        shelf)."""
+        low = min(self.levels, key=lambda lv: lv.camera_y_median)
+        return Levels(
+            [
+                dataclasses.replace(
+                    lv,
+                    floor_y=floor0_y + lv.camera_y_median - low.camera_y_median,
+                    floor_source="cameras",
+                )
+                for lv in self.levels
+            ],
+            self.labels,
+        )
+
     def to_json(self) -> dict:
         return {"levels": [lv.to_json() for lv in self.levels]}
 
@@ -248,6 +269,9 @@ class Connector:
     id: str | None = None
     source: str = "track"  # "track" (from the stair photos) or "operator"
     n_tracks: int = 1  # stair walks merged into this connector
+    # Stairs found from photos: the plan points (x, z) of the walk from foot_a to foot_b;
+    # where people walk through the floors' height, so no floor to walk on there.
+    track: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self):
         if self.kind not in CONNECTOR_KINDS:
@@ -294,6 +318,8 @@ class Connector:
             out["id"] = self.id
         if self.n_tracks != 1:
             out["n_tracks"] = self.n_tracks
+        if self.track:
+            out["track"] = [[round(v, 3) for v in q] for q in self.track]
         return out
 
     @classmethod
@@ -328,6 +354,7 @@ class Connector:
             id=d.get("id"),
             source=d.get("source", "operator"),
             n_tracks=int(d.get("n_tracks", 1)),
+            track=tuple(_plan(q) for q in d.get("track", ())),
         )
 
 
@@ -397,9 +424,11 @@ def _track_connector(C, run, a: int, b: int, fy, p: LevelParams) -> Connector:
     length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
     fa = (float(pts[0, 0]), float(pts[0, 2]))
     fb = (float(pts[-1, 0]), float(pts[-1, 2]))
+    track = [(float(x), float(z)) for x, z in pts[:, [0, 2]]]
     if a > b:  # store with level_a < level_b
         a, b, fa, fb = b, a, fb, fa
-    return Connector("stairs", a, b, fa, fb, length)
+        track.reverse()
+    return Connector("stairs", a, b, fa, fb, length, track=tuple(track))
 
 
 def level_change_instruction(

@@ -35,6 +35,16 @@ NAVMESH = "nav/navmesh.npz"
 VIEWS = "nav/views.npz"
 POIS = "nav/pois.json"
 NAV_REPORT = "nav/report.json"
+# A map of several floors (docs/navigation.md, "Floors"): its levels, each with its mesh,
+# and the connectors between them. A one-floor map has no such file.
+LEVELS = "nav/levels.json"
+LEVELS_SCHEMA = "indoornav-levels/1"
+
+
+def level_navmesh(level: int) -> str:
+    """The mesh of one level: level 0's where a one-floor map has its only one."""
+    return NAVMESH if level == 0 else f"nav/navmesh_level{level}.npz"
+
 
 NAVMESH_FORMAT = "indoornav-navmesh"
 NAVMESH_VERSION = 1

@@ -24,6 +24,19 @@ UNKNOWN_HATCH = (112, 128, 156)
 LEGEND_BG = (255, 255, 255)
 LEGEND_FONT_PX = 11
 LEGEND_SWATCH = 12
+# Where a route changes floor (stairs, lift): a purple square, unlike start and goal.
+CONNECTOR = (130, 60, 170)
+CAPTION_PX = 20
+CAPTION_FONT_PX = 12
+
+
+def _connector_mark(d: ImageDraw.ImageDraw, q, r: int, kind: str) -> None:
+    """Where the route changes floor: a CONNECTOR square with the connector's initial."""
+    x, y = q
+    d.rectangle([x - 1.1 * r, y - 1.1 * r, x + 1.1 * r, y + 1.1 * r], fill=CONNECTOR,
+                outline=(0, 0, 0))  # fmt: skip
+    font = ImageFont.load_default(size=max(9, int(1.5 * r)))
+    d.text((x, y), kind[:1].upper(), fill=(255, 255, 255), font=font, anchor="mm")
 
 
 def _rings(geom):
@@ -91,10 +104,14 @@ def render_minimap(
     margin_m: float = 0.6,
     max_px: int = 1600,
     unknown=None,
+    ends: tuple[str, str] = ("start", "goal"),
+    caption: str | None = None,
 ) -> bytes:
     """`unknown`: the never-seen area (Polygon or MultiPolygon, may be empty or None),
     drawn hatched in UNKNOWN / UNKNOWN_HATCH with a legend strip under the plan; without
-    it the picture is what it always was."""
+    it the picture is what it always was. On a map of several floors, `ends` says what
+    the path's ends are ("start", "goal", or a connector: "stairs", "lift", drawn as a
+    CONNECTOR square with its initial) and `caption` is written in a strip below."""
     minx, minz, maxx, maxz = boundary.bounds
     scale = min(px_per_m, max_px / max(maxx - minx + 2 * margin_m, maxz - minz + 2 * margin_m))
     W = int(math.ceil((maxx - minx + 2 * margin_m) * scale))
@@ -103,12 +120,13 @@ def render_minimap(
     # The legend gets its own strip below the plan, so it never hides part of the room.
     legend = _legend_entries() if has_unknown else []
     legend_h = _legend_layout([label for label, _ in legend], W)[1] if legend else 0
+    caption_h = CAPTION_PX if caption else 0
 
     def px(xz) -> list[tuple[float, float]]:
         xz = np.asarray(xz, float).reshape(-1, 2)
         return [((x - minx + margin_m) * scale, (z - minz + margin_m) * scale) for x, z in xz]
 
-    img = Image.new("RGB", (W, H + legend_h), OUTSIDE)
+    img = Image.new("RGB", (W, H + legend_h + caption_h), OUTSIDE)
     d = ImageDraw.Draw(img)
     for ext, holes in _rings(walkable):
         d.polygon(px(ext), fill=FREE)
@@ -161,8 +179,11 @@ def render_minimap(
                 )
                 d.text((q[0] + r * 0.7, q[1] - r), str(k + 1), fill=(0, 0, 0))
         s0, g0 = pts[0], pts[-1]
-        d.ellipse([s0[0] - r, s0[1] - r, s0[0] + r, s0[1] + r], fill=START, outline=(0, 0, 0))
-        if start_heading_deg is not None:
+        if ends[0] != "start":
+            _connector_mark(d, s0, r, ends[0])
+        else:
+            d.ellipse([s0[0] - r, s0[1] - r, s0[0] + r, s0[1] + r], fill=START, outline=(0, 0, 0))
+        if start_heading_deg is not None and ends[0] == "start":
             h = math.radians(start_heading_deg)
             u = np.array([math.cos(h), math.sin(h)])  # (dx, dz): z is down in the image too
             tip = np.array(s0) + u * r * 3.0
@@ -172,15 +193,25 @@ def render_minimap(
             d.polygon(
                 [tuple(tip), tuple(base + n * r * 0.8), tuple(base - n * r * 0.8)], fill=START
             )
-        # The destination: a pin.
-        d.ellipse(
-            [g0[0] - r, g0[1] - 2.6 * r, g0[0] + r, g0[1] - 0.6 * r], fill=GOAL, outline=(0, 0, 0)
-        )
-        d.polygon(
-            [(g0[0] - r * 0.7, g0[1] - 1.2 * r), (g0[0] + r * 0.7, g0[1] - 1.2 * r), g0], fill=GOAL
-        )
+        if ends[1] != "goal":
+            _connector_mark(d, g0, r, ends[1])
+        else:  # the destination: a pin
+            d.ellipse(
+                [g0[0] - r, g0[1] - 2.6 * r, g0[0] + r, g0[1] - 0.6 * r],
+                fill=GOAL,
+                outline=(0, 0, 0),
+            )
+            d.polygon(
+                [(g0[0] - r * 0.7, g0[1] - 1.2 * r), (g0[0] + r * 0.7, g0[1] - 1.2 * r), g0],
+                fill=GOAL,
+            )
     if legend:
         _draw_legend(img, H, legend)  # last: covers anything drawn past the plan's edge
+    if caption:
+        top = H + legend_h
+        d.rectangle([0, top, W, top + caption_h], fill=LEGEND_BG)
+        font = ImageFont.load_default(size=CAPTION_FONT_PX)
+        d.text((6, top + 4), caption, fill=(0, 0, 0), font=font)
     buf = io.BytesIO()
     img.save(buf, format="PNG")
     return buf.getvalue()

@@ -45,6 +45,32 @@ class Views:
     def observers(self, point: int) -> np.ndarray:
         return self.obs_indices[self.obs_indptr[point] : self.obs_indptr[point + 1]]
 
+    def on_floor(self, keep: np.ndarray, floor_y: float) -> Views:
+        """The photos in `keep` (a mask) and the points they observe, in a frame whose
+        floor is at y = 0 (one level of a map of several floors): x' = x - floor_y e_y,
+        so each cam_from_world translation gains floor_y times its rotation's y column."""
+        idx = np.flatnonzero(keep)
+        remap = np.full(len(self.names), -1, np.int64)
+        remap[idx] = np.arange(len(idx))
+        indptr, indices, pts = [0], [], []
+        for p in range(len(self.points)):
+            seen = remap[self.observers(p)]
+            seen = seen[seen >= 0]
+            if len(seen):
+                pts.append(p)
+                indices.extend(seen.tolist())
+                indptr.append(len(indices))
+        return Views(
+            names=[self.names[i] for i in idx],
+            R=self.R[idx],
+            t=self.t[idx] + floor_y * self.R[idx][:, :, 1],
+            camera_idx=self.camera_idx[idx],
+            cameras=self.cameras,
+            points=self.points[pts].reshape(-1, 3) - [0.0, floor_y, 0.0],
+            obs_indptr=np.array(indptr, np.int64),
+            obs_indices=np.array(indices, np.int64),
+        )
+
     def to_bytes(self) -> bytes:
         buf = io.BytesIO()
         np.savez_compressed(

@@ -21,9 +21,9 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI, HTTPException
+from fastapi import APIRouter, FastAPI, HTTPException, Query
 from fastapi.responses import Response
 
 from contracts import mapstore
@@ -236,6 +236,11 @@ def route(
     for i, ins in enumerate(answer["instructions"]):
         ins["image_url"] = f"{base}/images/{text}-{i}" if nav.has_image(r, i) else None
     answer["minimap_url"] = f"{base}/minimaps/{text}"
+    if len(nav.levels) > 1:  # one top view per floor the route walks, in its order
+        walked = list(dict.fromkeys(i["level"] for i in answer["instructions"]))
+        answer["minimap_urls"] = [
+            {"level": lv, "url": f"{base}/minimaps/{text}?level={lv}"} for lv in walked
+        ]
     answer["map_version"] = version
     return answer
 
@@ -266,10 +271,19 @@ def instruction_image(
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}, 404: {}},
 )
-def minimap(map_id: MapIdDep, minimap_id: str, versions: VersionsDep) -> Response:
-    """The top view with the route drawn on it (PNG)."""
+def minimap(
+    map_id: MapIdDep,
+    minimap_id: str,
+    versions: VersionsDep,
+    level: Annotated[int | None, Query(ge=0, le=200)] = None,
+) -> Response:
+    """The top view with the route drawn on it (PNG); `level`: of that floor (default:
+    where the route starts)."""
     kept = _kept(versions, map_id, minimap_id)
-    png = kept.nav.minimap(kept.route)
+    try:
+        png = kept.nav.minimap(kept.route, level=level)
+    except KeyError as exc:
+        raise HTTPException(status_code=404, detail=str(exc).strip("'\"")) from None
     return Response(png, media_type="image/png", headers={"X-Map-Version": kept.version})
 
 
