@@ -12,6 +12,8 @@ export interface Located {
   inliers: number;
   map_version: string;
   elapsed_ms: number;
+  /** The floor (0 = the lowest; docs/navigation.md "Floors"); older services omit it. */
+  level?: number;
 }
 export interface NotFound {
   found: false;
@@ -26,7 +28,9 @@ export interface Poi {
 }
 
 export type Action =
-  | "start" | "left" | "right" | "slight_left" | "slight_right" | "straight" | "around" | "arrive";
+  | "start" | "left" | "right" | "slight_left" | "slight_right" | "straight" | "around" | "arrive"
+  // A change of floor, at the foot of the stairs or at the lift (maps of several floors).
+  | "stairs_up" | "stairs_down" | "lift";
 
 export interface Instruction {
   action: Action;
@@ -34,6 +38,7 @@ export interface Instruction {
   distance_m: number;
   position: Vec3;
   image_url: string | null;
+  level?: number; // the floor of `position` (absent: 0)
 }
 
 export interface Route {
@@ -42,13 +47,19 @@ export interface Route {
   instructions: Instruction[];
   minimap_url: string;
   map_version?: string;
+  /** Maps of several floors: one top view per floor walked, in order. */
+  minimap_urls?: { level: number; url: string }[];
+  /** An accessible route was asked for (`avoid`) and none exists: this one uses it. */
+  avoid_failed?: boolean;
+  reason?: string;
 }
 
 export type Endpoint = { position: Vec3 } | { poi: string };
 
 export interface Feature {
   type: "Feature";
-  properties: { kind?: string; [k: string]: unknown };
+  // level: the floor the feature is on (0 = the lowest; older plans lack it: 0).
+  properties: { kind?: string; level?: number; [k: string]: unknown };
   geometry: { type: "Polygon" | "MultiPolygon" | string; coordinates: unknown };
 }
 export interface FloorPlan {
@@ -151,9 +162,11 @@ export const api = {
       method: "POST", body: fd, timeoutMs: 90_000, onSlow,
     });
   },
-  route(map: string, from: Endpoint, to: Endpoint, heading?: number): Promise<Route> {
+  route(map: string, from: Endpoint, to: Endpoint, heading?: number, avoid: string[] = []): Promise<Route> {
     const body: Record<string, unknown> = { from, to };
     if (heading !== undefined) body.heading_deg = heading;
+    // Only when asked (the accessible-route option): a one-floor map's body stays as it was.
+    if (avoid.length) body.avoid = avoid;
     return request<Route>(`/v1/maps/${enc(map)}/route`, {
       method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
       timeoutMs: 30_000,

@@ -2,11 +2,16 @@
 // another photo) -> the route with swipeable photo instructions; "I am lost" relocates
 // and reroutes, "Go elsewhere" picks a new destination.
 //
+// On a map of several floors (docs/navigation.md "Floors") each minimap shows one floor,
+// with a floor switcher and "You are on floor N"; the step that changes floor is labelled
+// ("⬆ Stairs", "⬇ Stairs", "Lift") and swiping past it shows the next floor; "Avoid stairs"
+// asks for a step-free route. A one-floor map shows none of this.
+//
 // Nothing about the user is kept: the state below lives in memory for this page only
 // (no cookies, no storage; requests are sent with cache: "no-store").
 
 import { api, ApiError, type Endpoint, type FloorPlan, type Located, type Poi, type Route, type Vec3 } from "./api";
-import { Minimap } from "./minimap";
+import { levelsOf, Minimap } from "./minimap";
 import { contributeRequested, startContribute, wireContributeLink } from "./contribute";
 
 const $ = <T extends HTMLElement = HTMLElement>(id: string): T => {
@@ -35,7 +40,13 @@ const state = {
   // After "I am lost" finds nothing, the next successful photo reroutes to the same place.
   rerouteAfterLocate: false,
   busy: false,
+  // The plan's floors ([0] on a one-floor map) and the floor each minimap shows.
+  levels: [0] as number[],
+  view: { here: 0, route: 0 },
 };
+
+/** Several floors: the floor switcher, the floor texts and "Avoid stairs" are shown. */
+const multiFloor = (): boolean => state.levels.length > 1;
 
 let hereMap: Minimap;
 let routeMap: Minimap;
@@ -97,7 +108,7 @@ function dist2d(a: Vec3, b: Vec3): number {
 
 // --- map and places ----------------------------------------------------------------------
 
-async function loadMap(map: string): Promise<void> {
+async function loadMap(map: string): Promise<boolean> {
   state.map = map;
   document.body.dataset.map = map;
   state.here = null; state.dest = null; state.route = null;
@@ -106,7 +117,7 @@ async function loadMap(map: string): Promise<void> {
     state.pois = (await api.pois(map)).pois;
   } catch (e) {
     setStatus(errorText(e), "error", () => void loadMap(map));
-    return;
+    return false;
   }
   // The floor plan only draws the minimap: without it the rest still works.
   try {
@@ -116,9 +127,108 @@ async function loadMap(map: string): Promise<void> {
     state.plan = null;
     setStatus(`The minimap is not available (${errorText(e)}); positions are still shown as text.`, "info");
   }
+  state.levels = levelsOf(state.plan);
+  state.view = { here: state.levels[0], route: state.levels[0] };
+  setupFloors();
   renderPlaces();
   show("locate");
+  return true;
 }
+
+// --- floors (maps of several floors only) -------------------------------------------------
+
+type View = "here" | "route";
+
+/** The floor of a level-less answer (an older service, a one-floor map): the lowest. */
+const levelOr0 = (v: number | undefined): number => (typeof v === "number" ? v : 0);
+
+/** The switcher's buttons ("Floor 0", "Floor 1", ...) above both minimaps, or none. */
+function setupFloors(): void {
+  const multi = multiFloor();
+  $("avoid-pick").hidden = !multi;
+  if (!multi) ($("avoid-stairs") as HTMLInputElement).checked = false;
+  for (const where of ["here", "route"] as View[]) {
+    const box = $(`floors-${where}`);
+    box.hidden = !multi;
+    $(`floor-${where}`).hidden = !multi;
+    box.replaceChildren(
+      ...(multi ? state.levels : []).map((lv) => {
+        const b = document.createElement("button");
+        b.type = "button";
+        b.className = "floor-btn";
+        b.dataset.level = String(lv);
+        b.textContent = `Floor ${lv}`;
+        b.addEventListener("click", () => {
+          state.view[where] = lv;
+          if (where === "here") drawHere();
+          else drawRoute();
+        });
+        return b;
+      }),
+    );
+  }
+}
+
+/** The floor the user is on: where the photo was located, or the current step's floor. */
+function currentLevel(where: View): number | null {
+  if (where === "route") {
+    const ins = state.route?.instructions[state.step];
+    return ins ? levelOr0(ins.level) : null;
+  }
+  return state.here ? levelOr0(state.here.level) : null;
+}
+
+function renderFloors(where: View): void {
+  if (!multiFloor()) return;
+  const shown = state.view[where];
+  const cur = currentLevel(where);
+  for (const b of $(`floors-${where}`).querySelectorAll<HTMLButtonElement>("button")) {
+    const lv = Number(b.dataset.level);
+    b.setAttribute("aria-pressed", String(lv === shown));
+    if (lv === cur) b.setAttribute("aria-current", "location");
+    else b.removeAttribute("aria-current");
+  }
+  const el = $(`floor-${where}`);
+  el.dataset.current = cur === null ? "" : String(cur);
+  el.dataset.shown = String(shown);
+  if (cur === null) {
+    el.textContent = `Showing floor ${shown}`;
+    return;
+  }
+  el.textContent = `You are on floor ${cur}`;
+  if (cur !== shown) {
+    const other = document.createElement("span");
+    other.className = "showing";
+    other.textContent = ` · showing floor ${shown}`;
+    el.append(other);
+  }
+}
+
+/** The route's path cut into its legs by floor: each point goes to the floor whose
+ * instructions stand at the nearest height (path points are at their floor's height). */
+function routeLegs(r: Route): { level: number; points: Vec3[] }[] {
+  const heights = new Map<number, number>();
+  for (const ins of r.instructions) if (!heights.has(levelOr0(ins.level))) heights.set(levelOr0(ins.level), ins.position[1]);
+  const levelOf = (p: Vec3): number => {
+    let best = 0, bd = Infinity;
+    for (const [lv, y] of heights) if (Math.abs(p[1] - y) < bd) { bd = Math.abs(p[1] - y); best = lv; }
+    return best;
+  };
+  const legs: { level: number; points: Vec3[] }[] = [];
+  for (const p of r.path) {
+    const lv = levelOf(p);
+    const last = legs[legs.length - 1];
+    if (last && last.level === lv) last.points.push(p);
+    else legs.push({ level: lv, points: [p] });
+  }
+  return legs;
+}
+
+const CHANGES: Record<string, { badge: string; mark: string }> = {
+  stairs_up: { badge: "⬆ Stairs", mark: "S" },
+  stairs_down: { badge: "⬇ Stairs", mark: "S" },
+  lift: { badge: "⇅ Lift", mark: "L" },
+};
 
 function renderPlaces(): void {
   const q = normalise(($("place-search") as HTMLInputElement).value);
@@ -201,7 +311,8 @@ async function locate(file: File, purpose: Purpose): Promise<void> {
 function describeHere(): void {
   const h = state.here;
   if (!h) return;
-  hereMap.set({ plan: state.plan, me: h, pois: state.pois });
+  state.view.here = multiFloor() ? levelOr0(h.level) : state.levels[0];
+  drawHere();
   let near = "";
   let best: { p: Poi; d: number } | null = null;
   for (const p of state.pois) {
@@ -212,6 +323,19 @@ function describeHere(): void {
   $("where").textContent =
     `${near}The blue dot is you and the arrow points the way you face; purple dots are the named places ` +
     `(x ${h.position[0].toFixed(1)} m, z ${h.position[2].toFixed(1)} m, heading ${Math.round(h.heading_deg)}°).`;
+}
+
+function drawHere(): void {
+  const h = state.here;
+  if (!h) return;
+  if (!multiFloor()) {
+    hereMap.set({ plan: state.plan, me: h, pois: state.pois });
+    return;
+  }
+  const lv = state.view.here;
+  // The places have no floor yet (docs/navigation.md): all are shown on every floor.
+  hereMap.set({ plan: state.plan, level: lv, me: levelOr0(h.level) === lv ? h : null, pois: state.pois });
+  renderFloors("here");
 }
 
 // --- destination by photo ----------------------------------------------------------------
@@ -250,8 +374,15 @@ async function goTo(dest: Destination, prefix = ""): Promise<void> {
   state.dest = dest;
   setStatus(`Planning the route to ${dest.label}…`, "busy");
   try {
-    const r = await api.route(state.map, { position: here.position }, dest.to, here.heading_deg);
+    const avoid = multiFloor() && ($("avoid-stairs") as HTMLInputElement).checked ? ["stairs"] : [];
+    const r = await api.route(state.map, { position: here.position }, dest.to, here.heading_deg, avoid);
     state.route = r;
+    const note = $("avoid-note");
+    note.hidden = !avoid.length;
+    note.textContent = r.avoid_failed
+      ? `No step-free route: ${r.reason ?? "no route avoids the stairs"}. This route takes the stairs.`
+      : "Step-free route: no stairs.";
+    note.dataset.failed = String(!!r.avoid_failed);
     $("dest-name").textContent = dest.label;
     // Where this route starts and ends, for anyone checking the page (and the tests).
     $("screen-route").dataset.from = r.path[0]?.join(",") ?? "";
@@ -274,6 +405,7 @@ async function goTo(dest: Destination, prefix = ""): Promise<void> {
 
 const ICONS: Record<string, string> = {
   start: "↑", straight: "↑", left: "←", right: "→", slight_left: "↖", slight_right: "↗", around: "↩", arrive: "◉",
+  stairs_up: "⬆", stairs_down: "⬇", lift: "⇅",
 };
 
 function renderSteps(r: Route): void {
@@ -301,8 +433,20 @@ function renderSteps(r: Route): void {
       text.append(icon, document.createTextNode(ins.text));
       const meta = document.createElement("p");
       meta.className = "meta";
-      meta.textContent = `Step ${i + 1} of ${n}` + (ins.action === "arrive" ? "" : ` · ${fmtM(remainingFrom(r, i))} to go from here`);
-      card.append(photo, text, meta);
+      meta.textContent = `Step ${i + 1} of ${n}` + (multiFloor() ? ` · Floor ${levelOr0(ins.level)}` : "") +
+        (ins.action === "arrive" ? "" : ` · ${fmtM(remainingFrom(r, i))} to go from here`);
+      card.append(photo);
+      const change = CHANGES[ins.action];
+      if (change) {
+        // The change of floor, unmissable: what to take and to which floor.
+        const badge = document.createElement("p");
+        badge.className = "change";
+        badge.dataset.change = ins.action;
+        const next = r.instructions[i + 1];
+        badge.textContent = change.badge + (next ? ` · to floor ${levelOr0(next.level)}` : "");
+        card.append(badge);
+      }
+      card.append(text, meta);
       li.append(card);
       return li;
     }),
@@ -359,13 +503,47 @@ function goStep(i: number): void {
   const left = remainingFrom(r, state.step);
   $("remaining").textContent = ins.action === "arrive" ? "You have arrived." : `${fmtM(left)} to go`;
   $("remaining").dataset.remaining = left.toFixed(2);
+  // The floor of this step is shown: swiping past the stairs shows the floor they lead to.
+  state.view.route = levelOr0(ins.level);
+  drawRoute();
+}
+
+function drawRoute(): void {
+  const r = state.route;
+  if (!r) return;
+  const ins = r.instructions[state.step];
+  if (!multiFloor()) {
+    routeMap.set({
+      plan: state.plan,
+      me: state.step === 0 && state.here ? state.here : null,
+      path: r.path,
+      step: ins.position,
+      goal: r.path[r.path.length - 1] ?? null,
+    });
+    return;
+  }
+  const lv = state.view.route;
+  const on = (i: number) => levelOr0(r.instructions[i]?.level) === lv;
+  const marks: { position: Vec3; label: string }[] = [];
+  r.instructions.forEach((it, i) => {
+    const change = CHANGES[it.action];
+    if (change && on(i)) marks.push({ position: it.position, label: change.mark });
+    const before = CHANGES[r.instructions[i - 1]?.action ?? ""];
+    if (before && on(i)) marks.push({ position: it.position, label: before.mark }); // off the stairs
+  });
+  const last = r.instructions.length - 1;
   routeMap.set({
     plan: state.plan,
-    me: state.step === 0 && state.here ? state.here : null,
-    path: r.path,
-    step: ins.position,
-    goal: r.path[r.path.length - 1] ?? null,
+    level: lv,
+    me: state.step === 0 && state.here && on(0) ? state.here : null,
+    path: null,
+    legs: routeLegs(r).filter((l) => l.level === lv).map((l) => l.points),
+    frame: r.path,
+    step: on(state.step) ? ins.position : null,
+    goal: on(last) ? r.path[r.path.length - 1] ?? null : null,
+    marks,
   });
+  renderFloors("route");
 }
 
 function setupCarousel(): void {
@@ -470,7 +648,30 @@ async function start(): Promise<void> {
   const map = want ?? maps[0];
   mapSel.replaceChildren(...maps.map((m) => new Option(m, m, m === map, m === map)));
   $("map-pick").hidden = maps.length < 2;
-  await loadMap(map);
+  if (!(await loadMap(map))) return;
+  const from = startFromLink();
+  if (from) {
+    state.here = from;
+    describeHere();
+    renderPlaces();
+    show("here");
+  }
+}
+
+/** A test and kiosk hook: `?from=x,y,z` (a position in the map's frame, as /localize
+ * answers it; optional `&heading=deg`, default 0, and `&level=k`, the floor, default 0)
+ * stands in for a located photo, so that the page opens on "You are here" there. Without
+ * it the page starts at "Locate me" as before. */
+function startFromLink(): Located | null {
+  const q = new URLSearchParams(location.search);
+  const xyz = (q.get("from") ?? "").split(",").map(Number);
+  if (xyz.length !== 3 || !xyz.every(Number.isFinite)) return null;
+  const heading = Number(q.get("heading") ?? 0);
+  const level = Number(q.get("level") ?? 0);
+  return {
+    found: true, position: xyz as Vec3, heading_deg: Number.isFinite(heading) ? heading : 0,
+    inliers: 0, map_version: "", elapsed_ms: 0, level: Number.isInteger(level) ? level : 0,
+  };
 }
 
 if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", () => void start());

@@ -1,7 +1,9 @@
 // The minimap: the map's floor plan seen from above (x right, z down the page, as the
 // dashboard and the server's minimap draw it), with the user, the route and the step shown.
+// On a map of several floors it draws one floor (`level`): that floor's features and the
+// parts of the route on it, in a frame that stays put when the floor changes.
 
-import type { FloorPlan, Vec3 } from "./api";
+import type { Feature, FloorPlan, Vec3 } from "./api";
 
 type Ring = [number, number][];
 type Poly = Ring[]; // outer ring, then holes
@@ -13,12 +15,33 @@ export interface MinimapState {
   goal?: Vec3 | null;
   step?: Vec3 | null;
   pois?: { name: string; position: Vec3 }[];
+  /** The floor shown: only its features are drawn (absent: all, as on a one-floor map). */
+  level?: number | null;
+  /** Pieces of the route drawn besides `path` (a route's legs on the floor shown). */
+  legs?: Vec3[][];
+  /** Points that only widen the view (the whole route, so that the frame keeps still). */
+  frame?: Vec3[];
+  /** Where the route changes floor: a purple square with the connector's initial. */
+  marks?: { position: Vec3; label: string }[];
 }
 
-function polygons(plan: FloorPlan, kind: string): Poly[] {
+/** The floor of a feature: `properties.level`, 0 when a plan predates floors. */
+export function featureLevel(f: Feature): number {
+  const v = f.properties.level;
+  return typeof v === "number" && Number.isFinite(v) ? v : 0;
+}
+
+/** The floors a plan has, lowest first ([0] for a one-floor plan, or an empty one). */
+export function levelsOf(plan: FloorPlan | null): number[] {
+  const s = new Set<number>((plan?.features ?? []).map(featureLevel));
+  return s.size ? [...s].sort((a, b) => a - b) : [0];
+}
+
+function polygons(plan: FloorPlan, kind: string, level: number | null = null): Poly[] {
   const out: Poly[] = [];
   for (const f of plan.features) {
     if (f.properties.kind !== kind) continue;
+    if (level !== null && featureLevel(f) !== level) continue;
     if (f.geometry.type === "Polygon") out.push(f.geometry.coordinates as Poly);
     else if (f.geometry.type === "MultiPolygon") out.push(...(f.geometry.coordinates as Poly[]));
   }
@@ -72,11 +95,14 @@ export class Minimap {
     const cssW = c.clientWidth;
     if (cssW === 0) return; // hidden: drawn when shown
     const { plan } = this.state;
+    const level = this.state.level ?? null;
     const pts: [number, number][] = [];
     if (plan) {
+      // Every floor's outline sets the view, so that switching floors does not move it.
       for (const kind of ["boundary", "walkable", "unknown"]) for (const poly of polygons(plan, kind)) pts.push(...poly[0]);
     }
-    const extra = [this.state.me?.position, ...(this.state.path ?? []), this.state.goal].filter(Boolean) as Vec3[];
+    const extra = [this.state.me?.position, ...(this.state.path ?? []), ...(this.state.legs ?? []).flat(),
+      ...(this.state.frame ?? []), this.state.goal].filter(Boolean) as Vec3[];
     for (const p of extra) pts.push([p[0], p[2]]);
     if (pts.length === 0) {
       c.height = 0;
@@ -97,7 +123,7 @@ export class Minimap {
     const ox = (cssW - (xmax - xmin) * s) / 2, oz = (cssH - (zmax - zmin) * s) / 2;
     // A plan with a never-seen area gets a key strip under it (with the 1 m bar), so that
     // neither covers part of the room.
-    const unknown = plan ? polygons(plan, "unknown") : [];
+    const unknown = plan ? polygons(plan, "unknown", level) : [];
     const keyH = unknown.length ? 26 : 0;
     const dpr = window.devicePixelRatio || 1;
     c.width = Math.round(cssW * dpr);
@@ -124,13 +150,13 @@ export class Minimap {
       }
     };
     if (plan) {
-      const walk = polygons(plan, "walkable");
-      const boundary = polygons(plan, "boundary");
+      const walk = polygons(plan, "walkable", level);
+      const boundary = polygons(plan, "boundary", level);
       fillPolys(boundary, "#8a837b");
       fillPolys(walk.length ? walk : boundary, "#fbfaf6");
       // Before the obstacles: what was seen stays on top of what was not.
       fillPolys(unknown, unknownPattern(g, dpr), "#56647d", 1);
-      fillPolys(polygons(plan, "obstacle"), "#8a837b");
+      fillPolys(polygons(plan, "obstacle", level), "#8a837b");
       for (const poly of boundary) {
         g.beginPath();
         poly[0].forEach(([x, z], i) => (i === 0 ? g.moveTo(X(x), Z(z)) : g.lineTo(X(x), Z(z))));
@@ -143,11 +169,22 @@ export class Minimap {
       g.beginPath(); g.arc(X(p.position[0]), Z(p.position[2]), 3.5, 0, 2 * Math.PI); g.fill();
     }
     const path = this.state.path;
-    if (path && path.length >= 2) {
+    const lines = [path, ...(this.state.legs ?? [])].filter((l): l is Vec3[] => !!l && l.length >= 2);
+    for (const line of lines) {
       g.lineJoin = "round"; g.lineCap = "round";
       g.strokeStyle = "#ffffff"; g.lineWidth = 8;
-      g.beginPath(); path.forEach((p, i) => (i === 0 ? g.moveTo(X(p[0]), Z(p[2])) : g.lineTo(X(p[0]), Z(p[2])))); g.stroke();
+      g.beginPath(); line.forEach((p, i) => (i === 0 ? g.moveTo(X(p[0]), Z(p[2])) : g.lineTo(X(p[0]), Z(p[2])))); g.stroke();
       g.strokeStyle = "#0b4f9c"; g.lineWidth = 4.5; g.stroke();
+    }
+    for (const m of this.state.marks ?? []) {
+      // Where to change floor (as the server's minimap marks it): a purple square, its initial.
+      const mx = X(m.position[0]), mz = Z(m.position[2]);
+      g.fillStyle = "#5b2a86"; g.strokeStyle = "#fff"; g.lineWidth = 2;
+      g.fillRect(mx - 9, mz - 9, 18, 18); g.strokeRect(mx - 9, mz - 9, 18, 18);
+      g.fillStyle = "#fff"; g.font = "bold 12px system-ui, sans-serif";
+      g.textAlign = "center"; g.textBaseline = "middle";
+      g.fillText(m.label, mx, mz + 0.5);
+      g.textAlign = "start"; g.textBaseline = "alphabetic";
     }
     const goal = this.state.goal ?? (path && path.length ? path[path.length - 1] : null);
     if (goal) {
@@ -203,7 +240,10 @@ export class Minimap {
     }
     // Where plan coordinates land (CSS px = ox + (x - xmin) * s): for tests and tooling.
     c.dataset.view = [ox, oz, s, xmin, zmin].map((v) => v.toFixed(4)).join(",");
-    c.dataset.drawn = [me ? "me" : "", path ? "path" : "", plan ? "plan" : "",
+    c.dataset.drawn = [me ? "me" : "", path || lines.length ? "path" : "", plan ? "plan" : "",
       unknown.length ? "unknown" : ""].filter(Boolean).join(" ");
+    // The floor drawn, on a map of several floors only.
+    if (level === null) c.removeAttribute("data-level");
+    else c.dataset.level = String(level);
   }
 }
