@@ -9,6 +9,7 @@
     maps/{map}/photosets/{photoset}/...   a set's manifest.json (its job message), gcp.csv
     maps/{map}/jobs/{job}.json            a published job's result (redelivery answers it)
     maps/{map}/pois.json                  the operators' POIs (outlive versions)
+    maps/{map}/connectors.json            the operators' connectors between floors (too)
     maps/{map}/uploads/{upload}/...       a resumable upload session (staged photos, commit)
 
 Publishing: a version number is claimed with a create-only write (no two publishers share
@@ -88,6 +89,7 @@ class Keys:
     claims = property(lambda self: self.prefix + "claims/")
     photos = property(lambda self: self.prefix + "photos/")
     pois = property(lambda self: self.prefix + "pois.json")
+    connectors = property(lambda self: self.prefix + "connectors.json")
     history = property(lambda self: self.prefix + "history/")
 
     def version(self, version: str) -> str:
@@ -447,13 +449,33 @@ def record_published_job(
     store.put_bytes(Keys(map_id).job(job_id), json.dumps(result, default=str).encode())
 
 
-def read_pois(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
-    """The operators' POIs as stored (a list of dicts; [] when there are none)."""
+def _read_list(store: ObjectStore, key: str) -> list[dict[str, Any]]:
     try:
-        raw = json.loads(store.get_bytes(Keys(map_id).pois))
+        raw = json.loads(store.get_bytes(key))
     except NotFound:
         return []
     return raw if isinstance(raw, list) else []
+
+
+def _update_list(
+    store: ObjectStore, key: str, change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]]
+) -> list[dict[str, Any]]:
+    """Read, change and write a JSON list by compare-and-set, again if another writer came
+    in between: concurrent writers never lose each other's entries."""
+    while True:
+        try:
+            raw, tag = store.get_tagged(key)
+            items = json.loads(raw)
+        except NotFound:
+            items, tag = [], None
+        new = change(items if isinstance(items, list) else [])
+        if store.put_if(key, json.dumps(new, indent=1).encode(), tag):
+            return new
+
+
+def read_pois(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
+    """The operators' POIs as stored (a list of dicts; [] when there are none)."""
+    return _read_list(store, Keys(map_id).pois)
 
 
 def update_pois(
@@ -461,18 +483,23 @@ def update_pois(
     map_id: str,
     change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]],
 ) -> list[dict[str, Any]]:
-    """Read, change and write the POIs by compare-and-set, again if another writer came
-    in between: concurrent writers never lose each other's POIs."""
-    key = Keys(map_id).pois
-    while True:
-        try:
-            raw, tag = store.get_tagged(key)
-            pois = json.loads(raw)
-        except NotFound:
-            pois, tag = [], None
-        new = change(pois if isinstance(pois, list) else [])
-        if store.put_if(key, json.dumps(new, indent=1).encode(), tag):
-            return new
+    """Read, change and write the POIs by compare-and-set (concurrent writers never lose
+    each other's POIs)."""
+    return _update_list(store, Keys(map_id).pois, change)
+
+
+def read_connectors(store: ObjectStore, map_id: str) -> list[dict[str, Any]]:
+    """The operators' connectors between floors (lifts, stairs the photos missed)."""
+    return _read_list(store, Keys(map_id).connectors)
+
+
+def update_connectors(
+    store: ObjectStore,
+    map_id: str,
+    change: Callable[[list[dict[str, Any]]], list[dict[str, Any]]],
+) -> list[dict[str, Any]]:
+    """As update_pois, for the operators' connectors."""
+    return _update_list(store, Keys(map_id).connectors, change)
 
 
 # --- the map's lock --------------------------------------------------------------------

@@ -315,6 +315,43 @@ class PoiList(BaseModel):
     pois: list[PoiPublic]
 
 
+# --- connectors between floors (docs/navigation.md, "Floors") --------------------------
+
+
+class ConnectorCreate(BaseModel):
+    """An operator's way between two floors: a lift (never found from photos), or stairs
+    the photos missed. `feet`: where it is entered on each of the two levels, [x, z] or
+    [x, y, z]; `length_m`: its cost in metres of walking (a lift's default: its height plus
+    30 m for the wait)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+    kind: Literal["stairs", "lift"]
+    levels: tuple[Annotated[int, Field(ge=0, le=200)], Annotated[int, Field(ge=0, le=200)]]
+    feet: tuple[list[Coord], list[Coord]]
+    length_m: Annotated[float, Field(ge=0, le=10_000)] | None = None
+
+    @model_validator(mode="after")
+    def _sound(self) -> ConnectorCreate:
+        if self.levels[0] == self.levels[1]:
+            raise ValueError("a connector joins two different levels")
+        if any(len(f) not in (2, 3) for f in self.feet):
+            raise ValueError("each foot is [x, z] or [x, y, z]")
+        return self
+
+
+class ConnectorPublic(ConnectorCreate):
+    model_config = ConfigDict(extra="allow")  # e.g. a found stair's track
+
+    id: str
+    source: Literal["track", "operator"] = "operator"
+
+
+class ConnectorList(BaseModel):
+    connectors: list[ConnectorPublic]
+
+
 class ErrorPublic(BaseModel):
     detail: str
 

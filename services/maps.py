@@ -12,7 +12,7 @@ from typing import Any
 from fastapi import HTTPException
 
 from contracts import mapstore
-from contracts.schemas import PoiCreate, PoiPublic
+from contracts.schemas import ConnectorCreate, ConnectorPublic, PoiCreate, PoiPublic
 from contracts.storage import NotFound, ObjectStore
 from services.common import MapVersions, NotAvailable, mapbundle_module
 
@@ -130,6 +130,52 @@ def find_poi(store: ObjectStore, versions: MapVersions, map_id: str, poi_id: str
         if p.id == poi_id:
             return p
     raise HTTPException(status_code=404, detail=f"map {map_id!r} has no POI {poi_id!r}")
+
+
+# --- connectors between floors ---------------------------------------------------------
+
+
+def operator_connectors(store: ObjectStore, map_id: str) -> list[ConnectorPublic]:
+    # Beside the versions, as POIs: an operator's lift survives rebuilds.
+    return [ConnectorPublic(**c, source="operator")
+            for c in mapstore.read_connectors(store, map_id)]  # fmt: skip
+
+
+def put_operator_connector(store: ObjectStore, map_id: str, c: ConnectorCreate) -> ConnectorPublic:
+    """Add or replace one connector (by id); concurrent writers keep each other's."""
+    new = c.model_dump(mode="json")
+
+    def change(items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        return [x for x in items if x.get("id") != c.id] + [new]
+
+    mapstore.update_connectors(store, map_id, change)
+    return ConnectorPublic(**new, source="operator")
+
+
+def delete_operator_connector(store: ObjectStore, map_id: str, connector_id: str) -> bool:
+    gone = []
+
+    def change(items: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        gone[:] = [x for x in items if x.get("id") == connector_id]
+        return [x for x in items if x.get("id") != connector_id]
+
+    mapstore.update_connectors(store, map_id, change)
+    return bool(gone)
+
+
+def connectors(store: ObjectStore, versions: MapVersions, map_id: str) -> list[ConnectorPublic]:
+    """The current version's connectors found from its photos, then the operators' (one
+    with a found one's id replaces it)."""
+    found: list[ConnectorPublic] = []
+    if versions.current(map_id) is not None:
+        try:
+            nav = navigation_of(versions, map_id)
+            found = [ConnectorPublic(**c.to_json()) for c in nav.connectors]
+        except NotAvailable:
+            pass
+    merged = {c.id: c for c in found}
+    merged.update({c.id: c for c in operator_connectors(store, map_id)})
+    return list(merged.values())
 
 
 # --- navigation and exports ------------------------------------------------------------

@@ -190,3 +190,23 @@ def test_the_route_service_answers_across_floors(two_floors, svc_stack, svc_buil
         acc = api.post("/v1/maps/floors/route", json={**body, "avoid": ["stairs"]}).json()
         assert acc["avoid_failed"] is True and acc["reason"] == "no route avoids the stairs"
         assert acc["minimap_url"] != ans["minimap_url"]  # the id says what was avoided
+        # An operator sets the lift; the stairs found from the photos are listed beside it.
+        lift = {"id": "lift-sw", "kind": "lift", "levels": [0, 1], "feet": [[1.0, 6.0], [1.0, 6.0]]}
+        assert httpx.post(f"{svc_stack.base_url}/v1/maps/floors/connectors", json=lift,
+                          timeout=30).status_code == 401  # fmt: skip
+        bad = {**lift, "levels": [1, 1]}
+        assert api.post("/v1/maps/floors/connectors", json=bad).status_code == 422
+        r = api.post("/v1/maps/floors/connectors", json=lift)
+        assert r.status_code == 201 and r.json()["source"] == "operator", r.text
+        listed = {c["id"]: c for c in api.get("/v1/maps/floors/connectors").json()["connectors"]}
+        assert listed["lift-sw"]["kind"] == "lift"
+        assert [c["source"] for c in listed.values() if c["kind"] == "stairs"] == ["track"]
+        acc = api.post("/v1/maps/floors/route", json={**body, "avoid": ["stairs"]}).json()
+        acts = [i["action"] for i in acc["instructions"]]
+        assert "lift" in acts and "stairs_up" not in acts and "avoid_failed" not in acc, acts
+        png = api.get(acc["minimap_urls"][1]["url"])  # drawn with the lift, again
+        assert png.status_code == 200
+        assert api.delete("/v1/maps/floors/connectors/lift-sw").status_code == 204
+        assert api.delete("/v1/maps/floors/connectors/lift-sw").status_code == 404
+        again = api.post("/v1/maps/floors/route", json={**body, "avoid": ["stairs"]}).json()
+        assert again["avoid_failed"] is True

@@ -257,9 +257,12 @@ class Navigation:
         heading_deg: float | None = None,
         pois: list[dict] | None = None,
         avoid: Sequence[str] = (),
+        connectors: Sequence[dict] = (),
     ) -> NavRoute:
         """`avoid`: connector kinds the route must not use (AVOIDABLE). A map of one floor
-        has no connector, so every route on it already avoids them."""
+        has no connector, so every route on it already avoids them. `connectors`: the
+        operators' (Connector.from_json dicts with an `id`), beside the map's own; one with
+        a found connector's id replaces it."""
         s, _ = self.resolve(start, "from", pois)
         g, name = self.resolve(goal, "to", pois)
         if heading_deg is not None and not math.isfinite(heading_deg):
@@ -268,16 +271,25 @@ class Navigation:
         if bad:
             raise RouteError(f"avoid: unknown {', '.join(bad)} (known: {', '.join(AVOIDABLE)})")
         if self.multi is not None:
-            return self._route_levels(s, g, heading_deg, name, set(avoid))
+            multi = self.multi
+            if connectors:
+                extra = [Connector.from_json({"source": "operator", **c}, self.floor_y)
+                         for c in connectors]  # fmt: skip
+                ids = {c.id for c in extra}
+                own = [c for c in self.connectors if c.id not in ids]
+                multi = MultiLevelRouter(self.multi.routers, own + extra, self.floor_y)
+            return self._route_levels(multi, s, g, heading_deg, name, set(avoid))
         r = self.router.route(s, g)
         ins = make_instructions(r.plan, heading_deg, name, r.partial)
         return NavRoute(r, ins, heading_deg, name)
 
-    def _route_levels(self, s, g, heading_deg, name, avoid: set[str]) -> NavRoute:
+    def _route_levels(
+        self, multi: MultiLevelRouter, s, g, heading_deg, name, avoid: set[str]
+    ) -> NavRoute:
         """A route on a map of several floors: a leg on each floor it walks, joined at the
         connectors' feet by the instruction to change floor."""
         sl, gl = self.level_at(s), self.level_at(g)
-        mr = self.multi.route(sl, s, gl, g, avoid=avoid)
+        mr = multi.route(sl, s, gl, g, avoid=avoid)
         ins: list[Instruction] = []
         leg_of: list[int] = []
         legs: list[tuple[int, np.ndarray]] = []

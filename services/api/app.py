@@ -16,11 +16,14 @@ import uuid
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, FastAPI, File, Form, HTTPException, UploadFile
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 
 from contracts import mapstore
 from contracts.queue import QueueUnavailable
 from contracts.schemas import (
+    ConnectorCreate,
+    ConnectorList,
+    ConnectorPublic,
     JobList,
     JobPublic,
     MakeCurrent,
@@ -476,6 +479,42 @@ def add_poi(map_id: MapIdDep, poi: PoiCreate, store: StoreDep) -> PoiPublic:
     if not map_exists(store, map_id):
         raise HTTPException(status_code=404, detail=f"no map {map_id!r}")
     return mapdata.put_operator_poi(store, map_id, poi)
+
+
+@router.get("/maps/{map_id}/connectors", response_model=ConnectorList, dependencies=[Public])
+def get_connectors(map_id: MapIdDep, store: StoreDep, versions: VersionsDep) -> ConnectorList:
+    """The ways between floors: stairs found from the photos, and the operators' (lifts)."""
+    return ConnectorList(connectors=mapdata.connectors(store, versions, map_id))
+
+
+@router.post(
+    "/maps/{map_id}/connectors",
+    status_code=201,
+    response_model=ConnectorPublic,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}},
+)
+def add_connector(map_id: MapIdDep, c: ConnectorCreate, store: StoreDep) -> ConnectorPublic:
+    """Add or replace an operator's connector between two floors (a lift; stairs the
+    photos missed); routes use it from the next request on."""
+    if not map_exists(store, map_id):
+        raise HTTPException(status_code=404, detail=f"no map {map_id!r}")
+    return mapdata.put_operator_connector(store, map_id, c)
+
+
+@router.delete(
+    "/maps/{map_id}/connectors/{connector_id}",
+    status_code=204,
+    dependencies=[Operator],
+    responses={401: {}, 403: {}, 404: {}},
+)
+def delete_connector(map_id: MapIdDep, connector_id: str, store: StoreDep) -> Response:
+    """Remove an operator's connector (found stairs come back with the next build)."""
+    if not mapdata.delete_operator_connector(store, map_id, connector_id):
+        raise HTTPException(
+            status_code=404, detail=f"map {map_id!r} has no operator connector {connector_id!r}"
+        )
+    return Response(status_code=204)
 
 
 # --- operators: job control and deleting maps ------------------------------------------

@@ -156,16 +156,23 @@ def navigation_at(versions: MapVersions, map_id: str, version: str):
     return versions.loaded_at(map_id, version, "navigation", load)
 
 
-def _compute(nav: Any, rid: RouteId):
+def _compute(nav: Any, rid: RouteId, store: ObjectStore, map_id: str):
+    """The route of an id, with the operators' connectors between floors as they are now
+    (a map of one floor has no use for them)."""
+    extra = []
+    if len(nav.levels) > 1:
+        extra = [
+            c.model_dump(mode="json", exclude_none=True)
+            for c in mapdata.operator_connectors(store, map_id)
+        ]
     try:
-        return nav.route(
-            list(rid.start), list(rid.goal), heading_deg=rid.heading_deg, avoid=rid.avoid
-        )
+        return nav.route(list(rid.start), list(rid.goal), heading_deg=rid.heading_deg,
+                         avoid=rid.avoid, connectors=extra)  # fmt: skip
     except ValueError as exc:  # RouteError: outside the walkable area, unreachable, ...
         raise HTTPException(status_code=400, detail=str(exc)) from None
 
 
-def _kept(versions: MapVersions, map_id: str, text: str) -> _Kept:
+def _kept(versions: MapVersions, map_id: str, text: str, store: ObjectStore) -> _Kept:
     """The route an id names: from this process's cache, or computed again."""
     kept = ROUTES.get(map_id, text)
     if kept is not None:
@@ -173,7 +180,7 @@ def _kept(versions: MapVersions, map_id: str, text: str) -> _Kept:
     rid = RouteId.decode(text, map_id, get_settings())
     nav = navigation_at(versions, map_id, rid.version)
     try:
-        kept = _Kept(rid.version, nav, _compute(nav, rid))
+        kept = _Kept(rid.version, nav, _compute(nav, rid, store, map_id))
     except HTTPException:  # the route of a signed id was answered once: cannot happen
         raise HTTPException(status_code=404, detail=f"no route {text[:40]!r}") from None
     ROUTES.put(map_id, text, kept)
@@ -226,7 +233,7 @@ def route(
     avoid = tuple(k for k in AVOIDABLE if k in body.avoid)
     rid = RouteId(version, start, goal, body.heading_deg, avoid)  # type: ignore[arg-type]
     t0 = time.perf_counter()
-    r = _compute(nav, rid)
+    r = _compute(nav, rid, store, map_id)
     answer = nav.route_answer(r)
     # The query itself, without HTTP and JSON: what the navigation's latency goal is about.
     answer["elapsed_ms"] = round((time.perf_counter() - t0) * 1e3, 3)
@@ -257,7 +264,7 @@ def instruction_image(
     rid, _, idx = image_id.rpartition("-")
     if not rid or not idx.isdigit():
         raise HTTPException(status_code=404, detail=f"no image {image_id[:40]!r}")
-    kept = _kept(versions, map_id, rid)
+    kept = _kept(versions, map_id, rid, store)
     photos = versions.loaded(map_id, "photos", lambda _b, _v: PhotoSource(store, map_id))[1]
     try:
         jpeg = kept.nav.instruction_image(kept.route, int(idx), photos)
@@ -274,12 +281,13 @@ def instruction_image(
 def minimap(
     map_id: MapIdDep,
     minimap_id: str,
+    store: StoreDep,
     versions: VersionsDep,
     level: Annotated[int | None, Query(ge=0, le=200)] = None,
 ) -> Response:
     """The top view with the route drawn on it (PNG); `level`: of that floor (default:
     where the route starts)."""
-    kept = _kept(versions, map_id, minimap_id)
+    kept = _kept(versions, map_id, minimap_id, store)
     try:
         png = kept.nav.minimap(kept.route, level=level)
     except KeyError as exc:
