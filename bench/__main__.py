@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-ORDER = ["scene", "mapping", "navigation", "localization", "services", "reliability"]
+ORDER = ["scene", "mapping", "navigation", "floors", "localization", "services", "reliability"]
 
 
 def main(argv: list[str]) -> int:

@@ -284,3 +284,48 @@ def test_dashboard_merges_two_maps_into_a_new_one(browser, svc_stack, svc_versio
     assert (job["kind"], job["map_id"]) == ("merge", "small-merged")
     assert (job["state"], job["error"]) == ("failed", "cancelled by an operator"), job
     page.close()
+
+
+def test_dashboard_lists_the_floors_connectors_and_sets_a_lift(
+    browser, svc_stack, svc_built_map, tmp_path
+):
+    """A map of two floors (the small map's bundle with the two-floor navigation of
+    tests/test_levels_navigation.py): the Floors card lists the stairs found from the
+    photos; the operator sets a lift there, which routes avoiding the stairs then take,
+    and removes it again."""
+    from test_levels_navigation import STOREY, _cloud
+
+    from contracts import mapstore
+    from pipeline.navigation.build import build_navigation
+
+    store = svc_stack.store()
+    work = tmp_path
+    bundle = work / "bundle"
+    mapstore.fetch(store, svc_built_map["map_id"], None, bundle)
+    shutil.rmtree(bundle / "nav")
+    points, cams = _cloud()
+    build_navigation(work / "nav-src", points=points, camera_centers=cams)
+    shutil.copytree(work / "nav-src" / "nav", bundle / "nav")
+    mapstore.publish(store, "floors-dash", bundle)
+    page, asked = _page_accepting_dialogs(browser)
+    page.goto(f"{svc_stack.base_url}/dashboard/maps/floors-dash{_signed_in(svc_stack)}")
+    page.wait_for_selector("#connectorlist tr")
+    assert "found from the photos" in page.inner_text("#connectorlist")
+    assert page.locator("button.remove-connector").count() == 0  # found stairs stay
+    page.fill("#liftid", "lift-dash")
+    page.fill("#liftx", "1.0")
+    page.fill("#liftz", "6.0")
+    page.click("#liftform button")
+    page.wait_for_selector("#connectorlist tr[data-id='lift-dash']")
+    assert "set by an operator" in page.inner_text("#connectorlist tr[data-id='lift-dash']")
+    page.locator("#liftform").locator("..").screenshot(path=ARTIFACTS / "dashboard_floors.png")
+    body = {"from": {"position": [1.0, 0.0, 1.0]}, "to": {"position": [2.0, STOREY, 6.0]},
+            "avoid": ["stairs"]}  # fmt: skip
+    url = f"{svc_stack.base_url}/v1/maps/floors-dash/route"
+    r = httpx.post(url, json=body, headers=svc_stack.operator_headers, timeout=60).json()
+    assert "lift" in [i["action"] for i in r["instructions"]], r
+    page.click("#connectorlist tr[data-id='lift-dash'] button.remove-connector")
+    page.wait_for_selector("#connectorlist tr[data-id='lift-dash']", state="detached")
+    assert asked and "lift-dash" in asked[-1]
+    listed = httpx.get(f"{svc_stack.base_url}/v1/maps/floors-dash/connectors", timeout=30).json()
+    assert [c["kind"] for c in listed["connectors"]] == ["stairs"]

@@ -121,6 +121,11 @@ def test_a_route_up_the_stairs_says_so(two_floors):
     stairs = nav.connectors[0].length_m
     assert ans["length_m"] == pytest.approx(legs + stairs, abs=0.02)
     assert ans["length_m"] > np.hypot(goal[0] - start[0], goal[2] - start[2])
+    # The mesh export: one object a floor, at its height.
+    obj = nav.export("navmesh.obj", out / "mesh.obj").read_text()
+    assert obj.count("\no level_") == 2
+    ys = {round(float(v.split()[2]), 1) for v in obj.splitlines() if v.startswith("v ")}
+    assert ys == {0.0, round(nav.floor_y[1], 1)}
     # Pictures: a top view of each floor with its leg.
     for level in (0, 1):
         png = nav.minimap(r, level=level)

@@ -69,6 +69,9 @@ class LevelParams:
     max_track_step_m: float = 5.0
     # Connectors between the same two levels whose feet are within this are one (m, plan).
     merge_feet_m: float = 1.5
+    # The stairs' feet are found where the stair cameras' rise meets the levels' camera
+    # heights; at most this far beyond the first and last camera of the walk (m).
+    climb_extrapolate_m: float = 1.5
 
 
 # An average lift wait plus door time of ~25 s, at a walking pace of ~1.2 m/s, costs as much
@@ -385,7 +388,9 @@ def find_connectors(
     p = params or LevelParams()
     C = np.asarray(camera_centres, float).reshape(-1, 3)
     labels = np.asarray(labels, int)
+    levels = list(levels)
     fy = {lv.index: lv.floor_y for lv in levels}
+    eye = {lv.index: lv.camera_y_median for lv in levels}
     seq = np.arange(len(C)) if order is None else np.asarray(order, int)
     tracks: list[Connector] = []
     last = -1  # position in seq of the last labelled camera
@@ -397,7 +402,8 @@ def find_connectors(
             run = seq[last : pos + 1]
             steps = np.linalg.norm(np.diff(C[run], axis=0), axis=1)
             if len(steps) and steps.max() <= p.max_track_step_m:
-                tracks.append(_track_connector(C, run, int(labels[seq[last]]), int(lab), fy, p))
+                a, b = int(labels[seq[last]]), int(lab)
+                tracks.append(_track_connector(C, run, a, b, fy, p, (eye[a], eye[b])))
         last = pos
     merged: list[Connector] = []
     for t in sorted(tracks, key=lambda c: c.length_m):
@@ -417,7 +423,47 @@ def find_connectors(
     ]
 
 
-def _track_connector(C, run, a: int, b: int, fy, p: LevelParams) -> Connector:
+def _climb(C: np.ndarray, eye: tuple[float, float], p: LevelParams):
+    """Where a walk between two levels leaves one floor and reaches the other: the stair
+    cameras' heights, against their distance along the walk in plan, lie on a line (a
+    flight rises evenly); it meets the two levels' median camera heights at the stairs'
+    feet. The last camera counted on a level may already stand on the first steps (its
+    height is within the level's band), so the feet are placed by that line, not by it.
+    (plan points from foot to foot, 3D length), or None when the line is not one climb."""
+    plan = C[:, [0, 2]]
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(plan, axis=0), axis=1))]
+    inner = slice(1, len(C) - 1)
+    if len(C) < 5 or np.ptp(s[inner]) < 0.5:
+        return None
+    slope, icpt = np.polyfit(s[inner], C[inner, 1], 1)
+    if abs(slope) < 0.2:  # flatter than any stair
+        return None
+    s0, s1 = sorted(((eye[0] - icpt) / slope, (eye[1] - icpt) / slope))
+    reach = p.climb_extrapolate_m
+    s0, s1 = max(s0, s[0] - reach), min(s1, s[-1] + reach)
+    if s1 - s0 < 0.5:
+        return None
+
+    def at(x: float) -> np.ndarray:  # along the walk, beyond its ends along its end steps
+        k = int(np.clip(np.searchsorted(s, x) - 1, 0, len(s) - 2))
+        seg = max(s[k + 1] - s[k], 1e-9)
+        return plan[k] + (x - s[k]) / seg * (plan[k + 1] - plan[k])
+
+    inside = [plan[i] for i in range(len(s)) if s0 < s[i] < s1]
+    track = [at(s0), *inside, at(s1)]
+    return track, float((s1 - s0) * np.hypot(1.0, slope))
+
+
+def _track_connector(C, run, a: int, b: int, fy, p: LevelParams, eye=None) -> Connector:
+    climb = None if eye is None else _climb(C[run], eye, p)
+    if climb is not None:
+        pts, length = climb
+        fa, fb = (float(pts[0][0]), float(pts[0][1])), (float(pts[-1][0]), float(pts[-1][1]))
+        track = [(float(x), float(z)) for x, z in pts]
+        if a > b:
+            a, b, fa, fb = b, a, fb, fa
+            track.reverse()
+        return Connector("stairs", a, b, fa, fb, length, track=tuple(track))
     pts = C[run].copy()
     pts[1:-1, 1] -= p.eye_height_m  # the stair cameras' feet
     pts[0, 1], pts[-1, 1] = fy[a], fy[b]

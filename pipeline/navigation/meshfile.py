@@ -189,10 +189,17 @@ def load_navmesh(path: str | Path) -> NavMesh:
     return NavMesh.from_bytes(Path(path).read_bytes())
 
 
-def navmesh_obj(mesh: NavMesh) -> str:
-    """The mesh as Wavefront OBJ in world coordinates (y = 0), for export and viewers."""
+def navmesh_obj(mesh: NavMesh, floors: list[tuple[int, float, NavMesh]] | None = None) -> str:
+    """The mesh as Wavefront OBJ in world coordinates (y = 0), for export and viewers; a
+    map of several floors gives `floors` ((level, floor height, mesh) each), one object
+    `level_k` per floor at its height."""
     lines = [f"# indoornav navigation mesh, agent radius {mesh.agent_radius_m} m"]
-    lines += [f"v {x:.4f} 0 {z:.4f}" for x, z in mesh.vertices]
-    # OBJ faces counter-clockwise seen from +Y: plan (x, z) CCW is clockwise from above.
-    lines += [f"f {a + 1} {c + 1} {b + 1}" for a, b, c in mesh.triangles]
+    base = 1
+    for level, y, m in floors or [(0, 0.0, mesh)]:
+        if floors:
+            lines.append(f"o level_{level}")
+        lines += [f"v {x:.4f} {y:.4g} {z:.4f}" for x, z in m.vertices]
+        # OBJ faces counter-clockwise seen from +Y: plan (x, z) CCW is clockwise from above.
+        lines += [f"f {a + base} {c + base} {b + base}" for a, b, c in m.triangles]
+        base += len(m.vertices)
     return "\n".join(lines) + "\n"

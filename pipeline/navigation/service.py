@@ -226,7 +226,10 @@ class Navigation:
         if name.endswith(".geojson"):
             path.write_text(json.dumps(self._floorplan))
         elif name == "navmesh.obj":
-            path.write_text(navmesh_obj(self.router.mesh))
+            floors = None
+            if len(self.floors) > 1:
+                floors = [(k, f.floor_y, f.router.mesh) for k, f in sorted(self.floors.items())]
+            path.write_text(navmesh_obj(self.router.mesh, floors))
         elif name == "obstacles.obj" and self._obstacles_obj is not None:
             path.write_text(self._obstacles_obj)
         else:
