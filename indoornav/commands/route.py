@@ -172,15 +172,26 @@ def _route(args) -> int:
                 print(f"route: instruction {i}: no image: {exc}", file=sys.stderr)
         (out / "minimap.png").write_bytes(nav.minimap(r))
         answer["minimap"] = str(out / "minimap.png")
+        if len(nav.levels) > 1:  # a top view of each floor the route walks
+            walked = dict.fromkeys(i["level"] for i in answer["instructions"])
+            answer["minimaps"] = {}
+            for lv in walked:
+                p = out / f"minimap_level{lv}.png"
+                p.write_bytes(nav.minimap(r, level=lv))
+                answer["minimaps"][lv] = str(p)
         print(f"route: images and minimap written to {out}", file=sys.stderr)
     if args.json:
         print(json.dumps(answer))
     else:
         flag = " (partial: " + answer["reason"] + ")" if answer.get("partial") else ""
+        if answer.get("avoid_failed"):
+            flag += f" ({answer['reason']}: this route takes them)"
         print(
             f"route: {answer['length_m']:.2f} m, {len(answer['instructions'])} instructions{flag}"
         )
+        floors = len(nav.levels) > 1
         for i, ins in enumerate(answer["instructions"]):
             x, _, z = ins["position"]
-            print(f"{i + 1:2d}. [{ins['action']}] {ins['text']}  at ({x:.2f}, {z:.2f})")
+            where = f", floor {ins['level']}" if floors else ""
+            print(f"{i + 1:2d}. [{ins['action']}] {ins['text']}  at ({x:.2f}, {z:.2f}{where})")
     return 0
