@@ -52,14 +52,13 @@ class Views:
         idx = np.flatnonzero(keep)
         remap = np.full(len(self.names), -1, np.int64)
         remap[idx] = np.arange(len(idx))
-        indptr, indices, pts = [0], [], []
-        for p in range(len(self.points)):
-            seen = remap[self.observers(p)]
-            seen = seen[seen >= 0]
-            if len(seen):
-                pts.append(p)
-                indices.extend(seen.tolist())
-                indptr.append(len(indices))
+        n_pts = len(self.points)
+        owner = np.repeat(np.arange(n_pts), np.diff(self.obs_indptr))  # nondecreasing
+        seen = remap[self.obs_indices]
+        ok = seen >= 0
+        owner, indices = owner[ok], seen[ok]  # still grouped by point, in order
+        pts = np.unique(owner)
+        indptr = np.r_[0, np.cumsum(np.bincount(owner, minlength=n_pts)[pts])]
         return Views(
             names=[self.names[i] for i in idx],
             R=self.R[idx],
@@ -67,8 +66,8 @@ class Views:
             camera_idx=self.camera_idx[idx],
             cameras=self.cameras,
             points=self.points[pts].reshape(-1, 3) - [0.0, floor_y, 0.0],
-            obs_indptr=np.array(indptr, np.int64),
-            obs_indices=np.array(indices, np.int64),
+            obs_indptr=indptr.astype(np.int64),
+            obs_indices=indices.astype(np.int64),
         )
 
     def to_bytes(self) -> bytes:
