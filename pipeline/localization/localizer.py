@@ -87,6 +87,14 @@ def _version_of(bundle: Path) -> str:
     return str(v) if v else bundle.name
 
 
+def _metric(bundle_dir: Path) -> bool:
+    """Whether the map is in metres (its GCPs agree with it: stats.json)."""
+    try:
+        return bool(json.loads((Path(bundle_dir) / "stats.json").read_text()).get("metric"))
+    except (OSError, ValueError):
+        return False
+
+
 class _MapState:
     """One map version: its pool and what the calling side needs (points, bounds)."""
 
@@ -103,12 +111,13 @@ class _MapState:
         self.names: list[str] = meta["names"]
         # The floor heights of the map's levels, lowest first, found from its cameras as
         # the navigation finds them (pipeline/navigation/levels.py): a map of one storey
-        # has one, and answers level 0.
-        order = np.argsort(np.array(self.names), kind="stable")
-        levels = detect_levels(centres, order)
-        self.floors: list[float] = (
-            [0.0] if len(levels) < 2 else [lv.floor_y for lv in levels.anchored()]
-        )
+        # has one, and answers level 0; so does a map without scale (heights in no unit).
+        self.floors: list[float] = [0.0]
+        if _metric(bundle_dir):
+            order = np.argsort(np.array(self.names), kind="stable")
+            levels = detect_levels(centres, order)
+            if len(levels) > 1:
+                self.floors = [lv.floor_y for lv in levels.anchored()]
         self.meta = meta
         workers = config.workers or os.cpu_count() or 1
         self._workers = workers
