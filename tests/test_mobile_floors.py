@@ -129,6 +129,10 @@ def test_floor_switcher_stairs_step_and_avoid_stairs(phone_browser, svc_stack, f
     assert _pixels(page, "minimap-here") != px0
     _shot(page, "floors_02_here_floor1")
 
+    # The place upstairs says which floor it is on, not a distance through the ceiling.
+    place = f"#places button[data-poi='{floors_map['poi']['id']}']"
+    assert page.inner_text(f"{place} .dist") == "on floor 1"
+
     # The route to a place upstairs: step 1 on floor 0, then the stairs, then floor 1.
     with page.expect_response("**/route") as resp:
         page.click(f"#places button[data-poi='{floors_map['poi']['id']}']")

@@ -390,7 +390,7 @@ def _build_levels(
         lv = dataclasses.replace(lv, floor_y=lv.floor_y + fp.stats["floor_y_m"])
         plan = fp.to_geojson()
         features += plan["features"]
-        stats.append({"level": lv.index, **fp.stats})
+        stats.append({"level": lv.index, "floor_y": round(lv.floor_y, 3), **fp.stats})
         solids += [(o.polygon, o.height_m, lv.floor_y) for o in fp.obstacles]
         mesh = build_navmesh(fp.walkable, p.navmesh, meta={"source_points": len(sub.points)})
         save_navmesh(mesh, root / level_navmesh(lv.index))

@@ -65,6 +65,8 @@ export interface Feature {
 export interface FloorPlan {
   type: "FeatureCollection";
   features: Feature[];
+  // A map of several floors: each level's floor height (m), among its plan statistics.
+  properties?: { levels?: { level: number; floor_y?: number }[]; [k: string]: unknown };
 }
 
 /** An error whose message is meant for the user; `retry` says whether trying again may help. */

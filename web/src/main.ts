@@ -142,6 +142,18 @@ type View = "here" | "route";
 /** The floor of a level-less answer (an older service, a one-floor map): the lowest. */
 const levelOr0 = (v: number | undefined): number => (typeof v === "number" ? v : 0);
 
+/** The floor a place is on: the highest floor at most 0.3 m above its height (a place is
+ * given at its floor's height, which the floor as mapped may exceed by centimetres), as
+ * the route service decides it; 0 without floor heights in the plan. */
+function placeLevel(p: Poi): number {
+  const floors = (state.plan?.properties?.levels ?? [])
+    .filter((l) => typeof l.floor_y === "number")
+    .sort((a, b) => (a.floor_y as number) - (b.floor_y as number));
+  let level = 0;
+  for (const l of floors) if ((l.floor_y as number) <= p.position[1] + 0.3) level = l.level;
+  return level;
+}
+
 /** The switcher's buttons ("Floor 0", "Floor 1", ...) above both minimaps, or none. */
 function setupFloors(): void {
   const multi = multiFloor();
@@ -233,13 +245,19 @@ const CHANGES: Record<string, { badge: string; mark: string }> = {
 function renderPlaces(): void {
   const q = normalise(($("place-search") as HTMLInputElement).value);
   const here = state.here?.position;
+  // Several floors: a place on another floor says which, after those on the user's own.
+  const mine = state.here ? levelOr0(state.here.level) : null;
   const items = state.pois
     .filter((p) => normalise(p.name).includes(q) || normalise(p.id).includes(q))
-    .map((p) => ({ p, d: here ? dist2d(here, p.position) : null }))
-    .sort((a, b) => (a.d ?? 0) - (b.d ?? 0) || a.p.name.localeCompare(b.p.name));
+    .map((p) => {
+      const level = multiFloor() ? placeLevel(p) : mine;
+      const same = mine === null || level === mine;
+      return { p, level, d: here && same ? dist2d(here, p.position) : null, same };
+    })
+    .sort((a, b) => Number(b.same) - Number(a.same) || (a.d ?? 0) - (b.d ?? 0) || a.p.name.localeCompare(b.p.name));
   const ul = $("places");
   ul.replaceChildren(
-    ...items.map(({ p, d }) => {
+    ...items.map(({ p, d, level, same }) => {
       const li = document.createElement("li");
       const b = document.createElement("button");
       b.type = "button";
@@ -247,10 +265,10 @@ function renderPlaces(): void {
       const name = document.createElement("span");
       name.textContent = p.name;
       b.append(name);
-      if (d !== null) {
+      if (d !== null || !same) {
         const ds = document.createElement("span");
         ds.className = "dist";
-        ds.textContent = `${fmtM(d)} away`;
+        ds.textContent = same && d !== null ? `${fmtM(d)} away` : `on floor ${level}`;
         b.append(ds);
       }
       b.addEventListener("click", () => void goTo({ label: p.name, to: { poi: p.id }, position: p.position }));
@@ -333,8 +351,8 @@ function drawHere(): void {
     return;
   }
   const lv = state.view.here;
-  // The places have no floor yet (docs/navigation.md): all are shown on every floor.
-  hereMap.set({ plan: state.plan, level: lv, me: levelOr0(h.level) === lv ? h : null, pois: state.pois });
+  const pois = state.pois.filter((p) => placeLevel(p) === lv);
+  hereMap.set({ plan: state.plan, level: lv, me: levelOr0(h.level) === lv ? h : null, pois });
   renderFloors("here");
 }
 
