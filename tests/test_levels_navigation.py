@@ -215,3 +215,31 @@ def test_the_route_service_answers_across_floors(two_floors, svc_stack, svc_buil
         assert api.delete("/v1/maps/floors/connectors/lift-sw").status_code == 404
         again = api.post("/v1/maps/floors/route", json={**body, "avoid": ["stairs"]}).json()
         assert again["avoid_failed"] is True
+
+
+def test_two_flights_of_stairs_are_two_obstacles_on_each_floor(monkeypatch, tmp_path):
+    """Where the stairs run is no floor (build.stairwells); two flights make two pieces,
+    each its own obstacle (a MultiPolygon is no obstacle outline the OBJ export can
+    extrude)."""
+    from pipeline.navigation import build as nav_build
+    from pipeline.navigation.levels import Connector
+
+    found = nav_build.find_connectors
+
+    def with_a_second_flight(*args, **kwargs):
+        first = found(*args, **kwargs)[0]
+        second = Connector("stairs", 0, 1, (1.5, 1.0), (1.5, 5.8), first.length_m,
+                           id="stairs-west", track=((1.5, 1.0), (1.5, 5.8)))  # fmt: skip
+        return [first, second]
+
+    monkeypatch.setattr(nav_build, "find_connectors", with_a_second_flight)
+    points, cams = _cloud()
+    report = build_navigation(tmp_path, points=points, camera_centers=cams)
+    assert len(report["connectors"]) == 2
+    plan = json.loads((tmp_path / "nav" / "floorplan.geojson").read_text())
+    for level in (0, 1):
+        bands = [shape(f["geometry"]) for f in plan["features"]
+                 if f["properties"]["kind"] == "obstacle" and f["properties"]["level"] == level
+                 and f["properties"]["height_m"] == 0.0]  # fmt: skip
+        assert len(bands) == 2 and all(b.geom_type == "Polygon" for b in bands), level
+    assert (tmp_path / "nav" / "obstacles.obj").read_text().count("\no ") >= 4

@@ -382,8 +382,9 @@ def _build_levels(
         if rays:
             hole = hole.union(floor_openings(obs, levels, k, p))
         hole = hole.intersection(fp.boundary)
-        if hole.area > 0:
-            fp.obstacles.append(Obstacle(hole, 0.0, 0))
+        if hole.area > 0:  # one obstacle a piece (two flights, a band the outline cuts)
+            fp.obstacles += [Obstacle(g, 0.0, 0) for g in getattr(hole, "geoms", [hole])
+                             if g.geom_type == "Polygon" and g.area > 0]  # fmt: skip
             fp.walkable = fp.walkable.difference(hole)
             fp.stats["stairwell_m2"] = round(float(hole.area), 3)
         # The plan found the floor layer where the floor has points to show it.
