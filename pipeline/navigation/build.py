@@ -259,6 +259,20 @@ def build_navigation(
     mesh = build_navmesh(fp.walkable, p.navmesh, meta={"source_points": int(len(points))})
     timings["navmesh"] = time.perf_counter() - t
     save_navmesh(mesh, root / NAVMESH)
+    return _finish(root, p, views, pois, timings, t0, {"floorplan": fp.stats, "navmesh": mesh.meta})
+
+
+def _finish(
+    root: Path,
+    p: NavigationParams,
+    views: Views | None,
+    pois: list[dict] | None,
+    timings: dict[str, float],
+    t0: float,
+    contents: dict,
+) -> dict:
+    """The views and POIs saved, and the report (with `contents`: what was built) written
+    and listed in the manifest; returns the report."""
     if views is not None:
         views.save(root / VIEWS)
     save_pois(pois or [], root / POIS)
@@ -268,8 +282,7 @@ def build_navigation(
         "schema": "indoornav-nav-report/1",
         "available": True,
         "params": asdict(p),
-        "floorplan": fp.stats,
-        "navmesh": mesh.meta,
+        **contents,
         "views": 0 if views is None else len(views.names),
         "pois": len(pois or []),
         "timings_s": {k: round(v, 3) for k, v in timings.items()},
@@ -407,24 +420,8 @@ def _build_levels(
     doc = {"schema": LEVELS_SCHEMA, "levels": entries,
            "connectors": [c.to_json() for c in connectors]}  # fmt: skip
     (root / LEVELS).write_text(json.dumps(doc, indent=2))
-    if views is not None:
-        views.save(root / VIEWS)
-    save_pois(pois or [], root / POIS)
-    timings["total"] = time.perf_counter() - t0
-    report = {
-        "schema": "indoornav-nav-report/1",
-        "available": True,
-        "params": asdict(p),
-        "levels": entries,
-        "connectors": doc["connectors"],
-        "floorplan": {"levels": stats},
-        "views": 0 if views is None else len(views.names),
-        "pois": len(pois or []),
-        "timings_s": {k: round(v, 3) for k, v in timings.items()},
-    }
-    (root / NAV_REPORT).write_text(json.dumps(report, indent=2))
-    _add_to_manifest(root)
-    return report
+    built = {"levels": entries, "connectors": doc["connectors"], "floorplan": {"levels": stats}}
+    return _finish(root, p, views, pois, timings, t0, built)
 
 
 def _add_to_manifest(root: Path) -> None:
