@@ -17,6 +17,8 @@ from pathlib import Path
 
 import httpx
 
+from indoornav.ports import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -35,14 +37,6 @@ def summary(values: list[float]) -> dict:
         "p99": pct(values, 0.99),
         "max": round(max(values), 2) if values else None,
     }
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_http(url: str, proc: subprocess.Popen, timeout: float = 60) -> None:

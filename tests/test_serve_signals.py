@@ -17,16 +17,12 @@ import httpx
 import psutil
 import pytest
 
+from indoornav.ports import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 # What the brief of `serve` promises: everything it started is gone this long after it was
 # told to stop.
 STOP_BUDGET_S = 10.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _running(p: psutil.Process) -> bool:

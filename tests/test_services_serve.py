@@ -16,13 +16,9 @@ from pathlib import Path
 import httpx
 import pytest
 
+from indoornav.ports import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.mark.skipif(shutil.which("redis-server") is None, reason="redis-server not installed")

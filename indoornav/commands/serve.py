@@ -34,6 +34,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from indoornav.ports import free_port as _free_port
+
 # Seconds each stage of stopping may take; they add up to under 10 s. uvicorn waits this
 # long for requests in flight. A Celery worker's warm shutdown waits for its running task
 # (a build: minutes), so it is killed after its grace: the task's message was not
@@ -50,12 +52,6 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--no-worker", action="store_true", help="do not start a worker here")
     p.set_defaults(func=_serve)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_port(host: str, port: int, proc: subprocess.Popen, what: str, timeout: float) -> None:
