@@ -67,6 +67,9 @@ class LocalizerConfig:
     matching: str = "points"
     # When the candidates give no pose, match once more against every 3D point.
     fallback_direct: bool = True
+    # When no pass got near a pose for want of features or matches: the passes once
+    # more with the photo described as the map's photos were (pipeline.mapping.features).
+    described_as_map: bool = True
     max_side: int = DEFAULT_MAX_SIDE
     max_features: int = DEFAULT_MAX_FEATURES
     first_octave: int = 0
@@ -257,24 +260,51 @@ class Localizer:
         feats = ex.features
         diag["features"] = len(feats.descriptors)
         diag["focal_prior"] = feats.prior.source
-        if len(feats.descriptors) < MIN_QUERY_FEATURES:
-            return answer(False, reason=f"too little texture ({len(feats.descriptors)} features)")
+        n0 = len(feats.descriptors)
+        if n0 < MIN_QUERY_FEATURES:
+            found, kw = False, {"reason": f"too little texture ({n0} features)", "_retry": True}
+        else:
+            found, kw = self._passes(st, pool, ex, stages, diag, "")
+        if not found and cfg.described_as_map and kw.get("_retry"):
+            # No pass got near a pose for want of features or matches: describe the photo
+            # as the map's photos were (an upsampled first octave, a lower peak threshold),
+            # which finds more features in a plain or dim view, and try the passes again.
+            fx = pool.submit(w_extract_safe, image_bytes, cfg.top_k, method, True).result()
+            n1 = 0 if isinstance(fx, BadImage) else len(fx.features.descriptors)
+            if n1 > n0 and n1 >= MIN_QUERY_FEATURES:
+                diag["as_map_first"] = kw.get("reason")
+                diag["as_map_features"] = n1
+                stages.update({"as_map_" + k: v for k, v in fx.timings_ms.items()})
+                found, kw = self._passes(st, pool, fx, stages, diag, "as_map_")
+        kw.pop("_retry", None)
+        return answer(found, **kw)
 
+    def _passes(
+        self,
+        st: _MapState,
+        pool: MatcherPool,
+        ex: Extracted,
+        stages: dict,
+        diag: dict,
+        prefix: str,
+    ) -> tuple[bool, dict]:
+        """The candidates' points, then every point, then matching guided by a tentative
+        pose: (found, answer fields)."""
+        cfg = self.config
         direct = cfg.retrieval == "direct"
-        found, kw = self._match_and_pose(st, pool, ex, direct, stages, diag, "")
+        found, kw = self._match_and_pose(st, pool, ex, direct, stages, diag, prefix)
         tried = [kw.pop("_matches", None)]
         if not found and not direct and cfg.fallback_direct and kw.get("_retry"):
             # The candidates did not hold the photo's place (blur and novel views defeat
             # global descriptors more than local matching): match against every point.
-            diag["first_pass"] = kw.get("reason")
-            found, kw = self._match_and_pose(st, pool, ex, True, stages, diag, "fallback_")
+            diag[prefix + "first_pass"] = kw.get("reason")
+            found, kw = self._match_and_pose(st, pool, ex, True, stages, diag, prefix + "fallback_")
             tried.append(kw.pop("_matches", None))
         if not found and cfg.guided.enabled and kw.get("_retry"):
             ok, gkw = self._guided(st, pool, ex, [m for m in tried if m is not None], stages, diag)
             if ok or "inliers" in gkw:  # the guided pass got as far as a pose: its answer
                 found, kw = ok, gkw
-        kw.pop("_retry", None)
-        return answer(found, **kw)
+        return found, kw
 
     def _guided(
         self,

@@ -69,11 +69,27 @@ def w_ping() -> tuple[int, int]:
     return os.getpid(), rss
 
 
-def w_extract_safe(image_bytes: bytes, top_k: int, method: str) -> Extracted | BadImage:
-    """Decode, SIFT and retrieval. A bad photo is returned, not raised: it is an answer,
-    not a worker failure."""
+def _map_extractor() -> FeatureExtractor:
+    """SIFT as the mapping described the map's photos (pipeline.mapping.features): the
+    upsampled first octave and the lower peak threshold, made on first use."""
+    ext = _STATE.get("map_extractor")
+    if ext is None:
+        from pipeline.mapping.features import FeatureOptions
+
+        base = _STATE["extractor"]
+        ext = FeatureExtractor(base.max_side, base.max_features, first_octave=-1,
+                               peak_threshold=FeatureOptions().peak_threshold)  # fmt: skip
+        _STATE["map_extractor"] = ext
+    return ext
+
+
+def w_extract_safe(
+    image_bytes: bytes, top_k: int, method: str, as_map: bool = False
+) -> Extracted | BadImage:
+    """Decode, SIFT and retrieval (`as_map`: SIFT with the mapping's settings). A bad
+    photo is returned, not raised: it is an answer, not a worker failure."""
     try:
-        feats = _STATE["extractor"](image_bytes)
+        feats = (_map_extractor() if as_map else _STATE["extractor"])(image_bytes)
     except BadImage as exc:
         return exc
     t0 = time.perf_counter()
