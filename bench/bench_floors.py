@@ -40,20 +40,13 @@ import shapely
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.navigation_scenes import parse_seeds  # noqa: E402
 from bench.navigation_seeds import obstacle_coverage, plan_quality  # noqa: E402
 from pipeline.geometry import Pose  # noqa: E402
 from pipeline.navigation.levels import Connector  # noqa: E402
 from pipeline.navigation.meshfile import LEVELS  # noqa: E402
 
 STAIR_END_M = 1.0  # a leg's last metre before a stair foot is on the stairs' footprint
-
-
-def _parse_seeds(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def prepare(seed: int, work: Path) -> tuple[Path, Path, float]:
@@ -288,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     work = Path(args.work)
     rows = []
-    for seed in _parse_seeds(args.seeds):
+    for seed in parse_seeds(args.seeds):
         load = os.getloadavg()[0]
         scene, bundle, build_s = prepare(seed, work)
         row = evaluate(seed, scene, bundle, build_s)
