@@ -429,7 +429,8 @@ def _climb(C: np.ndarray, eye: tuple[float, float], p: LevelParams):
     flight rises evenly); it meets the two levels' median camera heights at the stairs'
     feet. The last camera counted on a level may already stand on the first steps (its
     height is within the level's band), so the feet are placed by that line, not by it.
-    (plan points from foot to foot, 3D length), or None when the line is not one climb."""
+    Returns (plan points from foot to foot, 3D length), or None when the line is not one
+    climb."""
     plan = C[:, [0, 2]]
     s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(plan, axis=0), axis=1))]
     inner = slice(1, len(C) - 1)
